@@ -1,0 +1,232 @@
+//! Runs a planned pipeline on the current rayon pool: stages of equal depth (independent
+//! branches) run concurrently; a table is dropped as soon as its last consumer has run.
+
+use std::panic::{AssertUnwindSafe, catch_unwind};
+use std::path::PathBuf;
+use std::sync::Mutex;
+
+use arrow::array::RecordBatch;
+use rayon::prelude::*;
+
+use crate::error::{RunError, StageError};
+use crate::plan::{PlannedPipeline, PlannedStage};
+use crate::stage::ExecCtx;
+use crate::table::Table;
+
+/// What a run produced. Files staged by `write` stages are renamed into place by
+/// [`RunOutput::commit_files`] once everything else has succeeded.
+#[derive(Debug)]
+pub struct RunOutput {
+    /// Result tables by name (`id` or `id.port`), in pipeline order.
+    pub results: Vec<(String, Table)>,
+    pub warnings: Vec<String>,
+    staged: Vec<(PathBuf, PathBuf)>,
+}
+
+impl RunOutput {
+    /// Moves staged files into place.
+    pub fn commit_files(&mut self) -> Result<(), RunError> {
+        for (tmp, target) in self.staged.drain(..) {
+            std::fs::rename(&tmp, &target).map_err(|e| RunError::Output {
+                path: target.display().to_string(),
+                message: e.to_string(),
+            })?;
+        }
+        Ok(())
+    }
+
+    /// Removes staged files (the run is abandoned).
+    pub fn discard_files(&mut self) {
+        for (tmp, _) in self.staged.drain(..) {
+            let _ = std::fs::remove_file(tmp);
+        }
+    }
+}
+
+impl Drop for RunOutput {
+    fn drop(&mut self) {
+        self.discard_files();
+    }
+}
+
+/// Observer of a run's progress (called from worker threads).
+pub trait Progress: Sync {
+    fn stage_started(&self, _stage: &str) {}
+    fn stage_finished(&self, _stage: &str, _seconds: f64) {}
+}
+
+/// No progress reporting.
+#[derive(Debug, Clone, Copy)]
+pub struct NoProgress;
+impl Progress for NoProgress {}
+
+/// Runs every stage. `protected` are the run's input files, which no stage may write.
+pub fn execute(
+    p: &PlannedPipeline,
+    protected: &[PathBuf],
+    batch_rows: usize,
+    progress: &dyn Progress,
+) -> Result<RunOutput, RunError> {
+    let n = p.stages.len();
+    let warnings = Mutex::new(p.warnings.clone());
+    let staged = Mutex::new(Vec::new());
+    let outputs: Vec<Mutex<Option<Vec<Table>>>> = (0..n).map(|_| Mutex::new(None)).collect();
+    let mut remaining: Vec<usize> = (0..n)
+        .map(|i| {
+            (0..n)
+                .map(|c| p.stages[c].inputs.iter().filter(|e| e.from == i).count())
+                .sum()
+        })
+        .collect();
+    let max_depth = p.graph.depth.iter().copied().max().unwrap_or(0);
+
+    let result = (|| -> Result<(), RunError> {
+        for level in 0..=max_depth {
+            let nodes: Vec<usize> = p
+                .graph
+                .order
+                .iter()
+                .copied()
+                .filter(|&i| p.graph.depth[i] == level)
+                .collect();
+            let level_results: Vec<Result<(), RunError>> = nodes
+                .par_iter()
+                .map(|&i| {
+                    let st = &p.stages[i];
+                    let inputs: Vec<Table> = st
+                        .inputs
+                        .iter()
+                        .map(|e| {
+                            outputs[e.from].lock().expect("outputs lock").as_ref().expect("input ran")[e.port].clone()
+                        })
+                        .collect();
+                    let ctx = ExecCtx {
+                        stage_id: &st.id,
+                        batch_rows,
+                        demand: p.demand[i].clone(),
+                        protected,
+                        warnings: &warnings,
+                        staged: &staged,
+                    };
+                    progress.stage_started(&st.id);
+                    let start = std::time::Instant::now();
+                    let out = run_stage(st, &inputs, &ctx)?;
+                    progress.stage_finished(&st.id, start.elapsed().as_secs_f64());
+                    *outputs[i].lock().expect("outputs lock") = Some(out);
+                    Ok(())
+                })
+                .collect();
+            for r in level_results {
+                r?;
+            }
+            // Free tables whose consumers have all run, unless they are results.
+            for &i in &nodes {
+                for e in &p.stages[i].inputs {
+                    remaining[e.from] -= 1;
+                    if remaining[e.from] == 0 && !p.results.iter().any(|r| r.node == e.from) {
+                        *outputs[e.from].lock().expect("outputs lock") = None;
+                    }
+                }
+            }
+        }
+        Ok(())
+    })();
+
+    let mut out = RunOutput {
+        results: Vec::new(),
+        warnings: warnings.into_inner().expect("warnings lock"),
+        staged: staged.into_inner().expect("staged lock"),
+    };
+    result?;
+    for r in &p.results {
+        let table = outputs[r.node].lock().expect("outputs lock").as_ref().expect("result ran")[r.port].clone();
+        out.results.push((r.name.clone(), table));
+    }
+    Ok(out)
+}
+
+fn run_stage(st: &PlannedStage, inputs: &[Table], ctx: &ExecCtx) -> Result<Vec<Table>, RunError> {
+    let outcome = catch_unwind(AssertUnwindSafe(|| st.stage.run(inputs, ctx)));
+    let tables = match outcome {
+        Ok(Ok(t)) => t,
+        Ok(Err(source)) => {
+            return Err(RunError::Stage {
+                stage: st.id.clone(),
+                source,
+            });
+        }
+        Err(panic) => {
+            let message = panic
+                .downcast_ref::<&str>()
+                .map(|s| (*s).to_owned())
+                .or_else(|| panic.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "unknown panic".to_owned());
+            return Err(RunError::Panic {
+                stage: st.id.clone(),
+                message,
+            });
+        }
+    };
+    conform_to_plan(st, tables)
+}
+
+/// Checks a stage's outputs against its plan and gives them the planned schemas (so units and
+/// sample rate are exactly what planning promised downstream stages).
+fn conform_to_plan(st: &PlannedStage, tables: Vec<Table>) -> Result<Vec<Table>, RunError> {
+    let contract = |message: String| RunError::Contract {
+        stage: st.id.clone(),
+        message,
+    };
+    if tables.len() != st.plan.outputs.len() {
+        return Err(contract(format!(
+            "returned {} tables, planned {}",
+            tables.len(),
+            st.plan.outputs.len()
+        )));
+    }
+    tables
+        .into_iter()
+        .zip(&st.plan.outputs)
+        .enumerate()
+        .map(|(port, (t, planned))| {
+            let got = t.schema();
+            let same = got.fields().len() == planned.fields().len()
+                && got
+                    .fields()
+                    .iter()
+                    .zip(planned.fields())
+                    .all(|(a, b)| a.name() == b.name() && a.data_type() == b.data_type());
+            if !same {
+                let show = |s: &arrow::datatypes::Schema| {
+                    s.fields()
+                        .iter()
+                        .map(|f| format!("{}: {}", f.name(), f.data_type()))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                };
+                return Err(contract(format!(
+                    "output port `{}` has columns [{}], planned [{}]",
+                    st.port_names[port],
+                    show(got),
+                    show(planned)
+                )));
+            }
+            if got == planned {
+                return Ok(t);
+            }
+            let batches = t
+                .batches()
+                .iter()
+                .map(|b| RecordBatch::try_new(planned.clone(), b.columns().to_vec()))
+                .collect::<Result<Vec<_>, _>>()
+                .map_err(|e| contract(e.to_string()))?;
+            Table::new(planned.clone(), batches).map_err(|e| contract(e.to_string()))
+        })
+        .collect()
+}
+
+impl From<(String, StageError)> for RunError {
+    fn from((stage, source): (String, StageError)) -> Self {
+        RunError::Stage { stage, source }
+    }
+}

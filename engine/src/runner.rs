@@ -1,0 +1,246 @@
+//! One pipeline over zero, one or many input files: load, plan, execute, write results.
+//!
+//! With several inputs the pipeline runs once per file, files in parallel on the same pool;
+//! a failing file is reported and the others still complete.
+
+use std::path::{Path, PathBuf};
+
+use rayon::prelude::*;
+use serde_json::{Map, Value, json};
+
+use crate::config::{PipelineConfig, UnsetVars, load_pipeline};
+use crate::diagnostic::Diagnostics;
+use crate::exec::{Progress, RunOutput, execute};
+use crate::output::{StagingDir, write_json, write_results};
+use crate::plan::{PlannedPipeline, plan_pipeline};
+use crate::registry::Registry;
+use crate::stage::CreateCtx;
+use crate::table::Table;
+
+/// What to run.
+#[derive(Debug, Clone, Default)]
+pub struct RunRequest {
+    pub pipeline: PathBuf,
+    pub inputs: Vec<PathBuf>,
+    /// `--set name=value`.
+    pub sets: Vec<(String, String)>,
+    pub out: PathBuf,
+    /// `--threads`; overrides `[settings] threads`.
+    pub threads: Option<usize>,
+}
+
+/// Why a run did not complete.
+#[derive(Debug)]
+pub enum RunFailure {
+    /// The command line or pipeline is invalid (exit code 2).
+    Invalid(Diagnostics),
+    /// Running failed (exit code 1).
+    Failed(String),
+}
+
+impl std::fmt::Display for RunFailure {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Invalid(d) => write!(f, "{d}"),
+            Self::Failed(m) => write!(f, "error: {m}"),
+        }
+    }
+}
+
+/// One file's outcome.
+#[derive(Debug)]
+pub struct FileOutcome {
+    pub input: Option<PathBuf>,
+    /// Result tables (small ones are also in `summary`), or the error text.
+    pub outcome: Result<Vec<(String, Table)>, String>,
+    pub warnings: Vec<String>,
+}
+
+/// A finished run (for a batch: possibly with failed files).
+#[derive(Debug)]
+pub struct RunReport {
+    pub summary: Value,
+    pub files: Vec<FileOutcome>,
+    pub out_dir: PathBuf,
+}
+
+impl RunReport {
+    pub fn failed_files(&self) -> usize {
+        self.files.iter().filter(|f| f.outcome.is_err()).count()
+    }
+}
+
+fn sets_for(req: &RunRequest, input: Option<&Path>) -> Vec<(String, String)> {
+    let mut sets = req.sets.clone();
+    if let Some(i) = input {
+        sets.retain(|(k, _)| k != "input");
+        sets.push(("input".to_owned(), i.display().to_string()));
+    }
+    sets
+}
+
+/// Loads and plans the pipeline for one input.
+pub fn prepare(
+    pipeline: &Path,
+    sets: &[(String, String)],
+    registry: &Registry,
+    offline: bool,
+) -> Result<PlannedPipeline, Diagnostics> {
+    let unset = if offline { UnsetVars::Keep } else { UnsetVars::Error };
+    let config: PipelineConfig = load_pipeline(pipeline, sets, unset)?;
+    let ctx = CreateCtx {
+        offline,
+        pipeline_dir: pipeline.parent().map(Path::to_path_buf).unwrap_or_default(),
+    };
+    plan_pipeline(config, registry, &ctx)
+}
+
+fn thread_pool(threads: usize) -> Result<rayon::ThreadPool, RunFailure> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .thread_name(|i| format!("sagnac-{i}"))
+        .build()
+        .map_err(|e| RunFailure::Failed(format!("cannot start worker threads: {e}")))
+}
+
+/// Runs a pipeline as the request says.
+pub fn run(req: &RunRequest, registry: &Registry, progress: &dyn Progress) -> Result<RunReport, RunFailure> {
+    // Plan the first (or only) file up front: a pipeline that is invalid for reasons that do
+    // not depend on the data fails the whole command with exit code 2.
+    let first = req.inputs.first().map(PathBuf::as_path);
+    let planned = prepare(&req.pipeline, &sets_for(req, first), registry, false);
+    let threads = req.threads.unwrap_or(match &planned {
+        Ok(p) => p.config.settings.threads,
+        Err(_) => 0,
+    });
+    let pool = thread_pool(threads)?;
+    let pipeline_name = req.pipeline.display().to_string();
+
+    if req.inputs.len() <= 1 {
+        let planned = planned.map_err(RunFailure::Invalid)?;
+        let staging = StagingDir::create(&req.out).map_err(RunFailure::Failed)?;
+        let (mut output, results) = pool
+            .install(|| run_planned(&planned, &req.inputs, &staging.path, progress))
+            .map_err(RunFailure::Failed)?;
+        let summary = json!({
+            "pipeline": pipeline_name,
+            "inputs": req.inputs.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
+            "results": Value::Object(results),
+            "warnings": output.warnings,
+        });
+        write_json(&staging.path.join("summary.json"), &summary).map_err(RunFailure::Failed)?;
+        output.commit_files().map_err(|e| RunFailure::Failed(e.to_string()))?;
+        let out_dir = staging.commit().map_err(RunFailure::Failed)?;
+        let files = vec![FileOutcome {
+            input: req.inputs.first().cloned(),
+            outcome: Ok(std::mem::take(&mut output.results)),
+            warnings: std::mem::take(&mut output.warnings),
+        }];
+        return Ok(RunReport { summary, files, out_dir });
+    }
+
+    // Batch. A problem that no input file can fix (a TOML or stage-type error) is invalid for
+    // all files alike; data-dependent planning errors fail only their file.
+    if let Err(d) = &planned
+        && load_pipeline(&req.pipeline, &sets_for(req, first), UnsetVars::Error).is_err()
+    {
+        return Err(RunFailure::Invalid(d.clone()));
+    }
+    drop(planned);
+    let staging = StagingDir::create(&req.out).map_err(RunFailure::Failed)?;
+    let dirs = batch_dir_names(&req.inputs);
+    let outcomes: Vec<(FileOutcome, Value, Option<RunOutput>)> = pool.install(|| {
+        req.inputs
+            .par_iter()
+            .zip(&dirs)
+            .map(|(input, dir)| {
+                let one = || -> Result<(RunOutput, Map<String, Value>), String> {
+                    let planned = prepare(&req.pipeline, &sets_for(req, Some(input)), registry, false)
+                        .map_err(|d| d.to_string())?;
+                    run_planned(&planned, std::slice::from_ref(input), &staging.path.join(dir), progress)
+                };
+                match one() {
+                    Ok((mut output, results)) => {
+                        let entry = json!({
+                            "input": input.display().to_string(),
+                            "status": "ok",
+                            "error": Value::Null,
+                            "results": Value::Object(results),
+                            "warnings": output.warnings,
+                        });
+                        let outcome = FileOutcome {
+                            input: Some(input.clone()),
+                            outcome: Ok(std::mem::take(&mut output.results)),
+                            warnings: output.warnings.clone(),
+                        };
+                        (outcome, entry, Some(output))
+                    }
+                    Err(e) => {
+                        let _ = std::fs::remove_dir_all(staging.path.join(dir));
+                        let entry = json!({
+                            "input": input.display().to_string(),
+                            "status": "failed",
+                            "error": e,
+                            "results": {},
+                        });
+                        let outcome = FileOutcome {
+                            input: Some(input.clone()),
+                            outcome: Err(e),
+                            warnings: Vec::new(),
+                        };
+                        (outcome, entry, None)
+                    }
+                }
+            })
+            .collect()
+    });
+    let mut files = Vec::new();
+    let mut entries = Vec::new();
+    let mut outputs = Vec::new();
+    for (f, e, o) in outcomes {
+        files.push(f);
+        entries.push(e);
+        outputs.extend(o);
+    }
+    let summary = json!({ "pipeline": pipeline_name, "files": entries });
+    write_json(&staging.path.join("summary.json"), &summary).map_err(RunFailure::Failed)?;
+    for o in &mut outputs {
+        o.commit_files().map_err(|e| RunFailure::Failed(e.to_string()))?;
+    }
+    let out_dir = staging.commit().map_err(RunFailure::Failed)?;
+    Ok(RunReport { summary, files, out_dir })
+}
+
+fn run_planned(
+    planned: &PlannedPipeline,
+    inputs: &[PathBuf],
+    dir: &Path,
+    progress: &dyn Progress,
+) -> Result<(RunOutput, Map<String, Value>), String> {
+    let mut output = execute(planned, inputs, planned.config.settings.batch_rows, progress).map_err(|e| e.to_string())?;
+    match write_results(dir, &output.results) {
+        Ok(summary) => Ok((output, summary)),
+        Err(e) => {
+            output.discard_files();
+            Err(e)
+        }
+    }
+}
+
+/// Result directory names for a batch: the file stems, made unique.
+fn batch_dir_names(inputs: &[PathBuf]) -> Vec<String> {
+    let mut names: Vec<String> = Vec::with_capacity(inputs.len());
+    for p in inputs {
+        let stem = p
+            .file_stem()
+            .map_or_else(|| "input".to_owned(), |s| s.to_string_lossy().to_string());
+        let mut name = stem.clone();
+        let mut k = 2;
+        while names.contains(&name) {
+            name = format!("{stem}-{k}");
+            k += 1;
+        }
+        names.push(name);
+    }
+    names
+}

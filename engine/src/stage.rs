@@ -1,0 +1,138 @@
+//! The `Stage` trait every built-in and plugin stage implements, and what it tells the engine.
+
+use std::collections::BTreeSet;
+use std::fmt::Debug;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+use arrow::datatypes::SchemaRef;
+
+use crate::error::{PlanError, StageError};
+use crate::table::Table;
+
+/// Which columns of one input a stage reads, so that readers project only those.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub enum Needs {
+    /// Every column (the default, always correct).
+    #[default]
+    All,
+    /// These columns, plus (when `passthrough`) whatever downstream stages need of the
+    /// stage's outputs that it hands on unchanged from this input.
+    Columns {
+        columns: Vec<String>,
+        passthrough: bool,
+    },
+}
+
+/// A stage's answer to planning: one schema per output port, in the order of its doc's ports.
+#[derive(Debug, Clone, Default)]
+pub struct StagePlan {
+    pub outputs: Vec<SchemaRef>,
+    /// Per input; missing entries mean [`Needs::All`].
+    pub needs: Vec<Needs>,
+    /// True when the stage needs the whole series at once (detrend, Allan, RLS) rather than
+    /// working batch by batch.
+    pub whole_series: bool,
+    /// Things the user should know that are not errors.
+    pub warnings: Vec<String>,
+}
+
+impl StagePlan {
+    pub fn new(outputs: Vec<SchemaRef>) -> Self {
+        Self {
+            outputs,
+            ..Self::default()
+        }
+    }
+
+    #[must_use]
+    pub fn needs(mut self, needs: Vec<Needs>) -> Self {
+        self.needs = needs;
+        self
+    }
+
+    #[must_use]
+    pub fn whole_series(mut self) -> Self {
+        self.whole_series = true;
+        self
+    }
+
+    #[must_use]
+    pub fn warn(mut self, warning: impl Into<String>) -> Self {
+        self.warnings.push(warning.into());
+        self
+    }
+}
+
+/// A typed processing step.
+pub trait Stage: Send + Sync + Debug {
+    /// Checks the input schemas and describes every output; reads no data.
+    fn plan(&self, inputs: &[SchemaRef]) -> Result<StagePlan, PlanError>;
+    /// Does the work on the input tables; returns one table per output port, each with exactly
+    /// the schema the plan gave for that port.
+    fn run(&self, inputs: &[Table], ctx: &ExecCtx) -> Result<Vec<Table>, StageError>;
+}
+
+/// What a stage may use while running.
+#[derive(Debug)]
+pub struct ExecCtx<'a> {
+    pub stage_id: &'a str,
+    pub batch_rows: usize,
+    /// Per output port: the columns downstream stages read (`None` = all).
+    pub demand: Vec<Option<BTreeSet<String>>>,
+    /// Files given as inputs of this run; no stage may write to them.
+    pub protected: &'a [PathBuf],
+    pub(crate) warnings: &'a Mutex<Vec<String>>,
+    pub(crate) staged: &'a Mutex<Vec<(PathBuf, PathBuf)>>,
+}
+
+impl ExecCtx<'_> {
+    /// Records a warning for the run report.
+    pub fn warn(&self, message: impl Into<String>) {
+        let msg = format!("{}: {}", self.stage_id, message.into());
+        self.warnings.lock().expect("warnings lock").push(msg);
+    }
+
+    /// The columns demanded of all output ports together (`None` = all).
+    pub fn demanded_columns(&self) -> Option<BTreeSet<String>> {
+        let mut all = BTreeSet::new();
+        for d in &self.demand {
+            all.extend(d.as_ref()?.iter().cloned());
+        }
+        Some(all)
+    }
+
+    /// A temporary path to write `target` to; the engine renames it into place only if the
+    /// whole run succeeds, so a failed run leaves no partial file.
+    pub fn stage_file(&self, target: &Path) -> Result<PathBuf, StageError> {
+        let target_abs = std::path::absolute(target).map_err(|e| StageError::io(target.display(), e))?;
+        for p in self.protected {
+            if std::path::absolute(p).is_ok_and(|a| a == target_abs) {
+                return Err(StageError::data(format!(
+                    "refusing to overwrite the input file {}",
+                    target.display()
+                )));
+            }
+        }
+        let name = target
+            .file_name()
+            .ok_or_else(|| StageError::io(target.display(), "not a file path"))?
+            .to_string_lossy();
+        let tmp = target.with_file_name(format!(".{name}.sagnac-tmp-{}", std::process::id()));
+        self.staged
+            .lock()
+            .expect("staged lock")
+            .push((tmp.clone(), target.to_path_buf()));
+        Ok(tmp)
+    }
+}
+
+/// What a factory may know when it creates a stage.
+#[derive(Debug, Clone, Default)]
+pub struct CreateCtx {
+    /// Validating without input files: source stages must not open files whose path is unset,
+    /// and plan against their documented default schema instead.
+    pub offline: bool,
+    /// Directory of the pipeline file.
+    pub pipeline_dir: PathBuf,
+}

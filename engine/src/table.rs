@@ -1,0 +1,170 @@
+//! `Table` = an Arrow schema plus record batches (chunked columns).
+//!
+//! Tables are cheap to clone: batches and their columns are reference counted, so a stage that
+//! leaves a column alone hands the same buffer on.
+
+use std::sync::Arc;
+
+use arrow::array::{Array, ArrayRef, Float64Array, RecordBatch};
+use arrow::compute::{cast, concat};
+use arrow::datatypes::{DataType, SchemaRef};
+use arrow::error::ArrowError;
+
+use crate::error::StageError;
+
+#[derive(Debug, Clone)]
+pub struct Table {
+    schema: SchemaRef,
+    batches: Vec<RecordBatch>,
+}
+
+impl Table {
+    /// A table from batches; every batch must have exactly `schema`'s fields.
+    pub fn new(schema: SchemaRef, batches: Vec<RecordBatch>) -> Result<Self, ArrowError> {
+        let batches = batches
+            .into_iter()
+            .map(|b| {
+                if b.schema().fields() == schema.fields() {
+                    b.with_schema(schema.clone())
+                } else {
+                    Err(ArrowError::SchemaError(format!(
+                        "batch fields {:?} differ from the table's {:?}",
+                        b.schema().fields(),
+                        schema.fields()
+                    )))
+                }
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(Self { schema, batches })
+    }
+
+    /// An empty table with a schema.
+    pub fn empty(schema: SchemaRef) -> Self {
+        Self {
+            schema,
+            batches: Vec::new(),
+        }
+    }
+
+    /// A table from whole columns, cut into batches of `batch_rows` rows without copying.
+    pub fn from_columns(
+        schema: SchemaRef,
+        columns: &[ArrayRef],
+        batch_rows: usize,
+    ) -> Result<Self, ArrowError> {
+        let rows = columns.first().map_or(0, arrow::array::Array::len);
+        if columns.iter().any(|c| c.len() != rows) {
+            return Err(ArrowError::InvalidArgumentError(
+                "columns of a table must have equal lengths".into(),
+            ));
+        }
+        let batch_rows = batch_rows.max(1);
+        let mut batches = Vec::with_capacity(rows.div_ceil(batch_rows));
+        let mut start = 0;
+        while start < rows || (rows == 0 && batches.is_empty() && !columns.is_empty()) {
+            let len = batch_rows.min(rows - start);
+            let cols = columns.iter().map(|c| c.slice(start, len)).collect();
+            batches.push(RecordBatch::try_new(schema.clone(), cols)?);
+            start += len;
+            if rows == 0 {
+                break;
+            }
+        }
+        Ok(Self { schema, batches })
+    }
+
+    pub fn schema(&self) -> &SchemaRef {
+        &self.schema
+    }
+
+    pub fn batches(&self) -> &[RecordBatch] {
+        &self.batches
+    }
+
+    pub fn num_rows(&self) -> usize {
+        self.batches.iter().map(RecordBatch::num_rows).sum()
+    }
+
+    /// The chunks of one column, or `None` if it does not exist.
+    pub fn column_chunks(&self, name: &str) -> Option<Vec<ArrayRef>> {
+        let idx = self.schema.index_of(name).ok()?;
+        Some(self.batches.iter().map(|b| b.column(idx).clone()).collect())
+    }
+
+    /// One column as a single array (concatenated only when it has several chunks).
+    pub fn column(&self, name: &str) -> Result<ArrayRef, StageError> {
+        let chunks = self
+            .column_chunks(name)
+            .ok_or_else(|| StageError::Internal(format!("column `{name}` missing at run time")))?;
+        match chunks.len() {
+            0 => Ok(arrow::array::new_empty_array(
+                self.schema.field_with_name(name)?.data_type(),
+            )),
+            1 => Ok(chunks.into_iter().next().expect("one chunk")),
+            _ => {
+                let refs: Vec<&dyn Array> = chunks.iter().map(AsRef::as_ref).collect();
+                Ok(concat(&refs)?)
+            }
+        }
+    }
+
+    /// One numeric column as contiguous `f64` values (integers and f32 are converted).
+    pub fn f64_values(&self, name: &str) -> Result<Vec<f64>, StageError> {
+        let mut out = Vec::with_capacity(self.num_rows());
+        for chunk in self
+            .column_chunks(name)
+            .ok_or_else(|| StageError::Internal(format!("column `{name}` missing at run time")))?
+        {
+            if let Some(a) = chunk.as_any().downcast_ref::<Float64Array>() {
+                out.extend_from_slice(a.values());
+            } else {
+                let c = cast(&chunk, &DataType::Float64)?;
+                let a = c
+                    .as_any()
+                    .downcast_ref::<Float64Array>()
+                    .ok_or_else(|| StageError::Internal("cast to Float64 failed".into()))?;
+                out.extend_from_slice(a.values());
+            }
+        }
+        Ok(out)
+    }
+
+    /// The same data under a schema with other metadata (fields must be identical).
+    pub fn with_schema(&self, schema: SchemaRef) -> Result<Self, ArrowError> {
+        Self::new(schema, self.batches.clone())
+    }
+
+    /// Concatenates all batches into one.
+    pub fn to_batch(&self) -> Result<RecordBatch, ArrowError> {
+        arrow::compute::concat_batches(&self.schema, &self.batches)
+    }
+}
+
+/// A column of `f64` values as an Arrow array.
+pub fn f64_array(values: Vec<f64>) -> ArrayRef {
+    Arc::new(Float64Array::from(values))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use arrow::array::Int64Array;
+    use arrow::datatypes::{Field, Schema};
+
+    #[test]
+    fn columns_are_chunked_without_copying_and_read_back() {
+        let schema = Arc::new(Schema::new(vec![
+            Field::new("a", DataType::Float64, false),
+            Field::new("b", DataType::Int64, false),
+        ]));
+        let a = f64_array((0..10).map(f64::from).collect());
+        let b: ArrayRef = Arc::new(Int64Array::from((0..10).collect::<Vec<i64>>()));
+        let t = Table::from_columns(schema, &[a.clone(), b], 4).unwrap();
+        assert_eq!(t.batches().len(), 3);
+        assert_eq!(t.num_rows(), 10);
+        assert_eq!(t.f64_values("b").unwrap()[9], 9.0);
+        let first = t.batches()[0].column(0).to_data();
+        assert_eq!(first.buffers()[0].as_ptr(), a.to_data().buffers()[0].as_ptr());
+        assert_eq!(t.column("a").unwrap().len(), 10);
+    }
+}

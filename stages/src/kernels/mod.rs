@@ -1,0 +1,7 @@
+//! Pure numeric functions on slices: no Arrow, no I/O. Each is tested against a slow, obvious
+//! oracle on seeded inputs and, where one exists, against published reference results.
+
+pub mod allan;
+pub mod allan_fit;
+pub mod block_mean;
+pub mod simulate;
