@@ -1,1 +1,288 @@
-fn main() {}
+//! `sagnac`: the command line. Argument parsing, progress display and exit codes only; the
+//! work is done by `sagnac-engine` and the stages of `sagnac-stages`.
+
+mod demo;
+mod progress;
+mod report;
+mod simulate_cmd;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand, ValueEnum};
+use sagnac_engine::Registry;
+use sagnac_engine::diagnostic::{Diagnostic, did_you_mean};
+use sagnac_engine::runner::{RunFailure, RunRequest, prepare, run};
+
+/// Exit code of a run that failed.
+const EXIT_FAILED: u8 = 1;
+/// Exit code of an invalid command line or pipeline.
+const EXIT_INVALID: u8 = 2;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "sagnac",
+    version,
+    about = "Ring-laser-gyro test recordings to calibration and noise figures"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
+enum Format {
+    Text,
+    Json,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Run a pipeline on one or more recordings.
+    Run {
+        /// The pipeline file (TOML).
+        pipeline: PathBuf,
+        /// An input recording; repeat it or give a glob to run the pipeline once per file.
+        #[arg(long = "input", short = 'i')]
+        inputs: Vec<String>,
+        /// Set a pipeline variable: `--set name=value` (fills `${name}`).
+        #[arg(long = "set", value_name = "NAME=VALUE")]
+        sets: Vec<String>,
+        /// Output directory for the results.
+        #[arg(long, short = 'o', default_value = "sagnac-out")]
+        out: PathBuf,
+        /// Worker threads (default: `[settings] threads`, 0 = one per core).
+        #[arg(long)]
+        threads: Option<usize>,
+        /// `text` prints the small results; `json` prints exactly the summary on stdout.
+        #[arg(long, value_enum, default_value = "text")]
+        format: Format,
+    },
+    /// Check a pipeline without running it (plans against the input's schema when given).
+    Validate {
+        pipeline: PathBuf,
+        #[arg(long = "input", short = 'i')]
+        input: Option<PathBuf>,
+        #[arg(long = "set", value_name = "NAME=VALUE")]
+        sets: Vec<String>,
+    },
+    /// List the stage types, or show the documentation of one.
+    Stages {
+        /// A stage type.
+        kind: Option<String>,
+    },
+    /// Write a simulated recording (Parquet or CSV) with its truth in the file metadata.
+    Simulate {
+        /// A preset: `dithered` (2 h at rest) or `rate_biased` (5 h at 60 deg/s).
+        #[arg(long, default_value = "dithered")]
+        preset: String,
+        /// Set a simulator parameter: `--set seed=7` (see `sagnac stages simulate`).
+        #[arg(long = "set", value_name = "NAME=VALUE")]
+        sets: Vec<String>,
+        /// Output file (`.parquet` or `.csv`).
+        #[arg(long, short = 'o')]
+        out: PathBuf,
+    },
+    /// Simulate a 2-hour dithered recording, run the ARW recipe on it and compare with truth.
+    Demo {
+        /// Directory for the recording, the recipe and its results.
+        #[arg(long, short = 'o', default_value = "sagnac-demo")]
+        out: PathBuf,
+    },
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let registry = sagnac_stages::builtin_registry();
+    match cli.command {
+        Command::Run {
+            pipeline,
+            inputs,
+            sets,
+            out,
+            threads,
+            format,
+        } => cmd_run(&registry, pipeline, &inputs, &sets, out, threads, format),
+        Command::Validate {
+            pipeline,
+            input,
+            sets,
+        } => cmd_validate(&registry, &pipeline, input.as_deref(), &sets),
+        Command::Stages { kind } => cmd_stages(&registry, kind.as_deref()),
+        Command::Simulate { preset, sets, out } => match parse_sets(&sets) {
+            Ok(sets) => simulate_cmd::run(&preset, &sets, &out),
+            Err(code) => code,
+        },
+        Command::Demo { out } => demo::run(&registry, &out),
+    }
+}
+
+/// Parses `name=value` pairs; a malformed one is a command-line error.
+fn parse_sets(sets: &[String]) -> Result<Vec<(String, String)>, ExitCode> {
+    sets.iter()
+        .map(|s| match s.split_once('=') {
+            Some((k, v)) if !k.trim().is_empty() => Ok((k.trim().to_owned(), v.to_owned())),
+            _ => {
+                eprintln!("error: `--set {s}` must have the form NAME=VALUE");
+                Err(ExitCode::from(EXIT_INVALID))
+            }
+        })
+        .collect()
+}
+
+/// Expands globs in `--input` arguments; a pattern matching nothing is an error.
+fn expand_inputs(inputs: &[String]) -> Result<Vec<PathBuf>, String> {
+    let mut out = Vec::new();
+    for i in inputs {
+        if i.contains(['*', '?', '[']) {
+            let paths = glob::glob(i).map_err(|e| format!("invalid glob `{i}`: {e}"))?;
+            let mut matched: Vec<PathBuf> = paths
+                .filter_map(Result::ok)
+                .filter(|p| p.is_file())
+                .collect();
+            if matched.is_empty() {
+                return Err(format!("`--input {i}` matches no file"));
+            }
+            matched.sort();
+            out.extend(matched);
+        } else {
+            let p = PathBuf::from(i);
+            if !p.is_file() {
+                return Err(format!("input file {} does not exist", p.display()));
+            }
+            out.push(p);
+        }
+    }
+    Ok(out)
+}
+
+fn cmd_run(
+    registry: &Registry,
+    pipeline: PathBuf,
+    inputs: &[String],
+    sets: &[String],
+    out: PathBuf,
+    threads: Option<usize>,
+    format: Format,
+) -> ExitCode {
+    let sets = match parse_sets(sets) {
+        Ok(s) => s,
+        Err(code) => return code,
+    };
+    let inputs = match expand_inputs(inputs) {
+        Ok(i) => i,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return ExitCode::from(EXIT_INVALID);
+        }
+    };
+    let req = RunRequest {
+        pipeline,
+        inputs,
+        sets,
+        out,
+        threads,
+    };
+    let progress = progress::TerminalProgress::new();
+    match run(&req, registry, &progress) {
+        Ok(report) => {
+            progress.finish();
+            let failed = report.failed_files();
+            match format {
+                Format::Json => println!(
+                    "{}",
+                    serde_json::to_string_pretty(&report.summary).unwrap_or_default()
+                ),
+                Format::Text => report::print_text(&report),
+            }
+            if failed > 0 {
+                eprintln!(
+                    "error: {failed} of {} input files failed (see above; the others completed)",
+                    report.files.len()
+                );
+                ExitCode::from(EXIT_FAILED)
+            } else {
+                ExitCode::SUCCESS
+            }
+        }
+        Err(RunFailure::Invalid(d)) => {
+            progress.finish();
+            eprintln!("{d}");
+            ExitCode::from(EXIT_INVALID)
+        }
+        Err(f @ RunFailure::Failed(_)) => {
+            progress.finish();
+            eprintln!("{f}");
+            ExitCode::from(EXIT_FAILED)
+        }
+    }
+}
+
+fn cmd_validate(
+    registry: &Registry,
+    pipeline: &std::path::Path,
+    input: Option<&std::path::Path>,
+    sets: &[String],
+) -> ExitCode {
+    let mut sets = match parse_sets(sets) {
+        Ok(s) => s,
+        Err(code) => return code,
+    };
+    if let Some(i) = input {
+        if !i.is_file() {
+            eprintln!("error: input file {} does not exist", i.display());
+            return ExitCode::from(EXIT_INVALID);
+        }
+        sets.retain(|(k, _)| k != "input");
+        sets.push(("input".into(), i.display().to_string()));
+    }
+    match prepare(pipeline, &sets, registry, input.is_none()) {
+        Ok(planned) => {
+            for w in &planned.warnings {
+                eprintln!("warning: {w}");
+            }
+            if !planned.config.unset_vars.is_empty() {
+                eprintln!(
+                    "note: validated without a value for {}; give `--input` to plan against a real file",
+                    planned
+                        .config
+                        .unset_vars
+                        .iter()
+                        .map(|v| format!("`${{{v}}}`"))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                );
+            }
+            report::print_plan(&planned);
+            ExitCode::SUCCESS
+        }
+        Err(d) => {
+            eprintln!("{d}");
+            ExitCode::from(EXIT_INVALID)
+        }
+    }
+}
+
+fn cmd_stages(registry: &Registry, kind: Option<&str>) -> ExitCode {
+    match kind {
+        None => {
+            report::print_stage_list(registry);
+            ExitCode::SUCCESS
+        }
+        Some(k) => match registry.get(k) {
+            Some(f) => {
+                report::print_stage_doc(f.doc(), registry.origin(k).unwrap_or("built-in"));
+                ExitCode::SUCCESS
+            }
+            None => {
+                let mut d = Diagnostic::new(format!("unknown stage type `{k}`"));
+                d = match did_you_mean(k, registry.kinds()) {
+                    Some(s) => d.label(format!("did you mean `{s}`?")),
+                    None => d.note("`sagnac stages` lists the stage types"),
+                };
+                eprint!("{d}");
+                ExitCode::from(EXIT_INVALID)
+            }
+        },
+    }
+}

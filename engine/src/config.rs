@@ -224,11 +224,15 @@ pub fn parse_pipeline(
     }
 
     match root.get("version") {
-        None => p.errors.push(
-            Diagnostic::new("missing `version`")
-                .at(&source, 0..0)
-                .note(format!("add `version = {PIPELINE_VERSION}` at the top of the file")),
-        ),
+        None => {
+            p.errors.push(
+                Diagnostic::new("missing `version`")
+                    .at(&source, 0..0)
+                    .note(format!(
+                        "add `version = {PIPELINE_VERSION}` at the top of the file"
+                    )),
+            );
+        }
         Some(v) => match v.get_ref() {
             DeValue::Integer(i) if i.as_str() == PIPELINE_VERSION.to_string() => {}
             _ => p.errors.push(
@@ -241,9 +245,8 @@ pub fn parse_pipeline(
     let description = root.get("description").and_then(|v| match v.get_ref() {
         DeValue::String(s) => Some(s.to_string()),
         _ => {
-            p.errors.push(
-                Diagnostic::new("`description` must be a string").at(&source, v.span()),
-            );
+            p.errors
+                .push(Diagnostic::new("`description` must be a string").at(&source, v.span()));
             None
         }
     });
@@ -292,8 +295,14 @@ pub fn parse_pipeline(
         },
     }
 
-    let keep = root.get("results").map(|r| p.results(r)).unwrap_or_default();
-    let plugins = root.get("plugins").map(|r| p.plugins(r)).unwrap_or_default();
+    let keep = root
+        .get("results")
+        .map(|r| p.results(r))
+        .unwrap_or_default();
+    let plugins = root
+        .get("plugins")
+        .map(|r| p.plugins(r))
+        .unwrap_or_default();
 
     if p.errors.is_empty() {
         Ok(PipelineConfig {
@@ -314,13 +323,20 @@ pub fn parse_pipeline(
 pub fn value_from_text(text: &str) -> toml::Value {
     let literal = format!("v = {text}");
     match literal.parse::<toml::Table>() {
-        Ok(mut t) => t.remove("v").unwrap_or_else(|| toml::Value::String(text.to_owned())),
+        Ok(mut t) => t
+            .remove("v")
+            .unwrap_or_else(|| toml::Value::String(text.to_owned())),
         Err(_) => toml::Value::String(text.to_owned()),
     }
 }
 
 impl Parser<'_> {
-    fn unknown_key(&mut self, key: &Spanned<std::borrow::Cow<'_, str>>, known: &[&str], what: &str) {
+    fn unknown_key(
+        &mut self,
+        key: &Spanned<std::borrow::Cow<'_, str>>,
+        known: &[&str],
+        what: &str,
+    ) {
         let name = key.get_ref().as_ref();
         let mut d = Diagnostic::new(format!("unknown {what} `{name}`")).at(self.source, key.span());
         d = match did_you_mean(name, known.iter().copied()) {
@@ -458,8 +474,10 @@ impl Parser<'_> {
                     }
                     _ => {
                         self.errors.push(
-                            Diagnostic::new(format!("`params` of stage `{id_text}` must be a table"))
-                                .at(self.source, v.span()),
+                            Diagnostic::new(format!(
+                                "`params` of stage `{id_text}` must be a table"
+                            ))
+                            .at(self.source, v.span()),
                         );
                         toml::Table::new()
                     }
@@ -534,7 +552,8 @@ impl Parser<'_> {
             }
             let Some(toml::Value::Array(items)) = self.substituted(val, "plugins.paths") else {
                 self.errors.push(
-                    Diagnostic::new("`paths` must be an array of strings").at(self.source, val.span()),
+                    Diagnostic::new("`paths` must be an array of strings")
+                        .at(self.source, val.span()),
                 );
                 continue;
             };
@@ -552,7 +571,9 @@ impl Parser<'_> {
 
     /// A value without substitution (for `[vars]`).
     fn plain_value(&mut self, v: &Spanned<DeValue<'_>>) -> Option<toml::Value> {
-        convert(v, &mut |_s, _span| Ok(None)).map_err(|d| self.errors.push(d)).ok()
+        convert(v, &mut |_s, _span| Ok(None))
+            .map_err(|d| self.errors.push(d))
+            .ok()
     }
 
     /// A value with `${name}` substituted, no span bookkeeping.
@@ -762,7 +783,10 @@ rate = "${rate}"
     fn set_overrides_vars_and_parses_literals() {
         let p = parse(BASIC, &[("rate", "90.5"), ("input", "b/c.parquet")]).unwrap();
         assert_eq!(p.stages[1].params.table["rate"].as_float(), Some(90.5));
-        assert_eq!(p.stages[0].params.table["path"].as_str(), Some("b/c.parquet"));
+        assert_eq!(
+            p.stages[0].params.table["path"].as_str(),
+            Some("b/c.parquet")
+        );
     }
 
     #[test]

@@ -175,7 +175,10 @@ pub fn levenshtein(a: &str, b: &str) -> usize {
 }
 
 /// The closest candidate to `name`, if it is close enough to be a plausible typo.
-pub fn did_you_mean<'a>(name: &str, candidates: impl IntoIterator<Item = &'a str>) -> Option<&'a str> {
+pub fn did_you_mean<'a>(
+    name: &str,
+    candidates: impl IntoIterator<Item = &'a str>,
+) -> Option<&'a str> {
     candidates
         .into_iter()
         .map(|c| (levenshtein(name, c), c))
@@ -198,7 +201,10 @@ mod tests {
 
     #[test]
     fn suggestions_pick_close_names_only() {
-        assert_eq!(did_you_mean("alan", ["allan", "allan_fit", "read"]), Some("allan"));
+        assert_eq!(
+            did_you_mean("alan", ["allan", "allan_fit", "read"]),
+            Some("allan")
+        );
         assert_eq!(did_you_mean("zzzzzz", ["allan", "read"]), None);
         assert_eq!(levenshtein("kitten", "sitting"), 3);
     }

@@ -8,7 +8,10 @@ use thiserror::Error;
 #[derive(Debug, Clone, Error)]
 pub enum PlanError {
     #[error("missing column `{column}` (available: {})", available.join(", "))]
-    MissingColumn { column: String, available: Vec<String> },
+    MissingColumn {
+        column: String,
+        available: Vec<String>,
+    },
     #[error("column `{column}` has type {found}, expected {expected}")]
     WrongType {
         column: String,
@@ -24,7 +27,10 @@ pub enum PlanError {
     #[error("{message}")]
     Invalid { message: String },
     #[error("{inner}")]
-    AtParam { inner: Box<PlanError>, param: String },
+    AtParam {
+        inner: Box<PlanError>,
+        param: String,
+    },
     #[error("{}", .0.iter().map(ToString::to_string).collect::<Vec<_>>().join("; "))]
     Many(Vec<PlanError>),
 }

@@ -1,9 +1,10 @@
 //! Runs a planned pipeline on the current rayon pool: stages of equal depth (independent
 //! branches) run concurrently; a table is dropped as soon as its last consumer has run.
 
+use std::collections::BTreeSet;
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::path::PathBuf;
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 
 use arrow::array::RecordBatch;
 use rayon::prelude::*;
@@ -97,7 +98,12 @@ pub fn execute(
                         .inputs
                         .iter()
                         .map(|e| {
-                            outputs[e.from].lock().expect("outputs lock").as_ref().expect("input ran")[e.port].clone()
+                            outputs[e.from]
+                                .lock()
+                                .expect("outputs lock")
+                                .as_ref()
+                                .expect("input ran")[e.port]
+                                .clone()
                         })
                         .collect();
                     let ctx = ExecCtx {
@@ -139,7 +145,12 @@ pub fn execute(
     };
     result?;
     for r in &p.results {
-        let table = outputs[r.node].lock().expect("outputs lock").as_ref().expect("result ran")[r.port].clone();
+        let table = outputs[r.node]
+            .lock()
+            .expect("outputs lock")
+            .as_ref()
+            .expect("result ran")[r.port]
+            .clone();
         out.results.push((r.name.clone(), table));
     }
     Ok(out)
@@ -167,12 +178,20 @@ fn run_stage(st: &PlannedStage, inputs: &[Table], ctx: &ExecCtx) -> Result<Vec<T
             });
         }
     };
-    conform_to_plan(st, tables)
+    conform_to_plan(st, &ctx.demand, tables)
 }
 
-/// Checks a stage's outputs against its plan and gives them the planned schemas (so units and
-/// sample rate are exactly what planning promised downstream stages).
-fn conform_to_plan(st: &PlannedStage, tables: Vec<Table>) -> Result<Vec<Table>, RunError> {
+/// Checks a stage's outputs against its plan and gives them the planned field metadata (so
+/// units and sample rate are exactly what planning promised downstream stages).
+///
+/// An output may leave out planned columns that no consumer demanded (a reader projects only
+/// what is read), but every demanded column must be there, and every column present must
+/// have the planned name and type.
+fn conform_to_plan(
+    st: &PlannedStage,
+    demand: &[Option<BTreeSet<String>>],
+    tables: Vec<Table>,
+) -> Result<Vec<Table>, RunError> {
     let contract = |message: String| RunError::Contract {
         stage: st.id.clone(),
         message,
@@ -190,37 +209,55 @@ fn conform_to_plan(st: &PlannedStage, tables: Vec<Table>) -> Result<Vec<Table>, 
         .enumerate()
         .map(|(port, (t, planned))| {
             let got = t.schema();
-            let same = got.fields().len() == planned.fields().len()
-                && got
-                    .fields()
+            let show = |s: &arrow::datatypes::Schema| {
+                s.fields()
                     .iter()
-                    .zip(planned.fields())
-                    .all(|(a, b)| a.name() == b.name() && a.data_type() == b.data_type());
-            if !same {
-                let show = |s: &arrow::datatypes::Schema| {
-                    s.fields()
-                        .iter()
-                        .map(|f| format!("{}: {}", f.name(), f.data_type()))
-                        .collect::<Vec<_>>()
-                        .join(", ")
-                };
-                return Err(contract(format!(
+                    .map(|f| format!("{}: {}", f.name(), f.data_type()))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            };
+            let mismatch = || {
+                contract(format!(
                     "output port `{}` has columns [{}], planned [{}]",
                     st.port_names[port],
                     show(got),
                     show(planned)
-                )));
+                ))
+            };
+            let mut indices = Vec::with_capacity(got.fields().len());
+            for f in got.fields() {
+                match planned.index_of(f.name()) {
+                    Ok(i) if planned.field(i).data_type() == f.data_type() => indices.push(i),
+                    _ => return Err(mismatch()),
+                }
             }
-            if got == planned {
+            let complete = indices.len() == planned.fields().len();
+            let demanded_present = match demand.get(port).and_then(Option::as_ref) {
+                None => complete,
+                Some(d) => d.iter().all(|c| got.field_with_name(c).is_ok()),
+            };
+            if !demanded_present || indices.windows(2).any(|w| w[0] >= w[1]) {
+                return Err(mismatch());
+            }
+            let target = if complete {
+                planned.clone()
+            } else {
+                Arc::new(
+                    planned
+                        .project(&indices)
+                        .map_err(|e| contract(e.to_string()))?,
+                )
+            };
+            if got == &target {
                 return Ok(t);
             }
             let batches = t
                 .batches()
                 .iter()
-                .map(|b| RecordBatch::try_new(planned.clone(), b.columns().to_vec()))
+                .map(|b| RecordBatch::try_new(target.clone(), b.columns().to_vec()))
                 .collect::<Result<Vec<_>, _>>()
                 .map_err(|e| contract(e.to_string()))?;
-            Table::new(planned.clone(), batches).map_err(|e| contract(e.to_string()))
+            Table::new(target, batches).map_err(|e| contract(e.to_string()))
         })
         .collect()
 }

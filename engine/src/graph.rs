@@ -41,7 +41,10 @@ impl Graph {
 
 /// Builds the graph. `docs[i]` is the doc of stage i's type when the type is known; ports of
 /// unknown types are not checked (their type error is reported elsewhere).
-pub fn build_graph(config: &PipelineConfig, docs: &[Option<&StageDoc>]) -> Result<Graph, Vec<Diagnostic>> {
+pub fn build_graph(
+    config: &PipelineConfig,
+    docs: &[Option<&StageDoc>],
+) -> Result<Graph, Vec<Diagnostic>> {
     let src = &config.source;
     let index: HashMap<&str, usize> = config
         .stages
@@ -73,7 +76,8 @@ pub fn build_graph(config: &PipelineConfig, docs: &[Option<&StageDoc>]) -> Resul
                     if let Some(p) = doc.port_index(input.port.as_deref()) {
                         p
                     } else {
-                        let ports: Vec<&str> = doc.outputs.iter().map(|o| o.name.as_str()).collect();
+                        let ports: Vec<&str> =
+                            doc.outputs.iter().map(|o| o.name.as_str()).collect();
                         let name = input.port.as_deref().unwrap_or("");
                         let mut d = Diagnostic::new(format!(
                             "stage `{}` ({}) has no output port `{name}`",
@@ -155,7 +159,9 @@ pub fn build_graph(config: &PipelineConfig, docs: &[Option<&StageDoc>]) -> Resul
 fn cycle_diagnostic(config: &PipelineConfig, inputs: &[Vec<Edge>], done: &[bool]) -> Diagnostic {
     // Walk backwards along inputs from any unordered node; within the unordered set every node
     // has an unordered input, so the walk must revisit a node.
-    let start = (0..done.len()).find(|&i| !done[i]).expect("an unordered node");
+    let start = (0..done.len())
+        .find(|&i| !done[i])
+        .expect("an unordered node");
     let mut path = vec![start];
     let mut seen = HashMap::from([(start, 0usize)]);
     let mut cur = start;
@@ -170,7 +176,10 @@ fn cycle_diagnostic(config: &PipelineConfig, inputs: &[Vec<Edge>], done: &[bool]
             cycle.reverse();
             // cycle lists producer -> consumer order; close it.
             cycle.push(cycle[0]);
-            let names: Vec<&str> = cycle.iter().map(|&i| config.stages[i].id.as_str()).collect();
+            let names: Vec<&str> = cycle
+                .iter()
+                .map(|&i| config.stages[i].id.as_str())
+                .collect();
             let first = &config.stages[cycle[1]];
             let closing = first
                 .inputs

@@ -21,6 +21,8 @@ pub mod table;
 pub use config::{PipelineConfig, StageParams};
 pub use diagnostic::{Diagnostic, Diagnostics};
 pub use error::{ParamError, PlanError, RunError, StageError};
-pub use registry::{ParamDoc, PortDoc, Registry, StageDoc, StageFactory, TypedFactory, parse_params};
+pub use registry::{
+    ParamDoc, PortDoc, Registry, StageDoc, StageFactory, TypedFactory, parse_params,
+};
 pub use stage::{CreateCtx, ExecCtx, Needs, Stage, StagePlan};
 pub use table::Table;

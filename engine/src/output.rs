@@ -5,9 +5,12 @@ use std::fs::File;
 use std::path::{Path, PathBuf};
 
 use arrow::array::{Array, AsArray};
-use arrow::datatypes::{DataType, Float32Type, Float64Type, Int32Type, Int64Type, UInt32Type, UInt64Type};
+use arrow::datatypes::{
+    DataType, Float32Type, Float64Type, Int32Type, Int64Type, UInt32Type, UInt64Type,
+};
 use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, ZstdLevel};
+use parquet::file::metadata::KeyValue;
 use parquet::file::properties::WriterProperties;
 use serde_json::{Map, Value, json};
 
@@ -53,9 +56,12 @@ fn cell_json(col: &dyn Array, r: usize) -> Value {
         DataType::Utf8 => json!(col.as_string::<i32>().value(r)),
         DataType::LargeUtf8 => json!(col.as_string::<i64>().value(r)),
         _ => json!(
-            arrow::util::display::ArrayFormatter::try_new(col, &arrow::util::display::FormatOptions::default())
-                .map(|f| f.value(r).to_string())
-                .unwrap_or_default()
+            arrow::util::display::ArrayFormatter::try_new(
+                col,
+                &arrow::util::display::FormatOptions::default()
+            )
+            .map(|f| f.value(r).to_string())
+            .unwrap_or_default()
         ),
     }
 }
@@ -63,10 +69,22 @@ fn cell_json(col: &dyn Array, r: usize) -> Value {
 /// Writes a table to a Parquet file (schema metadata, units included, are kept).
 pub fn write_parquet(path: &Path, table: &Table) -> Result<(), String> {
     let file = File::create(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    // Schema metadata (sample rate, pulse weights, ...) also goes into the file's key-value
+    // metadata, where other tools (pyarrow, Parquet viewers) look for it.
+    let kv: Vec<KeyValue> = table
+        .schema()
+        .metadata()
+        .iter()
+        .map(|(k, v)| KeyValue::new(k.clone(), v.clone()))
+        .collect();
     let props = WriterProperties::builder()
-        .set_compression(Compression::ZSTD(ZstdLevel::try_new(1).map_err(|e| e.to_string())?))
+        .set_compression(Compression::ZSTD(
+            ZstdLevel::try_new(1).map_err(|e| e.to_string())?,
+        ))
+        .set_key_value_metadata((!kv.is_empty()).then_some(kv))
         .build();
-    let mut w = ArrowWriter::try_new(file, table.schema().clone(), Some(props)).map_err(|e| e.to_string())?;
+    let mut w = ArrowWriter::try_new(file, table.schema().clone(), Some(props))
+        .map_err(|e| e.to_string())?;
     for b in table.batches() {
         w.write(b).map_err(|e| e.to_string())?;
     }
@@ -93,7 +111,8 @@ impl StagingDir {
     pub fn create(target: &Path) -> Result<Self, String> {
         if target.exists() {
             let is_ours = target.join("summary.json").is_file();
-            let empty = target.is_dir() && std::fs::read_dir(target).is_ok_and(|mut d| d.next().is_none());
+            let empty =
+                target.is_dir() && std::fs::read_dir(target).is_ok_and(|mut d| d.next().is_none());
             if !is_ours && !empty {
                 return Err(format!(
                     "output directory {} exists and is not a sagnac result directory (no summary.json); choose another --out",
@@ -106,7 +125,9 @@ impl StagingDir {
             _ => PathBuf::from("."),
         };
         std::fs::create_dir_all(&parent).map_err(|e| format!("{}: {e}", parent.display()))?;
-        let name = target.file_name().map_or_else(|| "out".into(), |n| n.to_string_lossy().to_string());
+        let name = target
+            .file_name()
+            .map_or_else(|| "out".into(), |n| n.to_string_lossy().to_string());
         let path = parent.join(format!(".{name}.sagnac-tmp-{}", std::process::id()));
         if path.exists() {
             std::fs::remove_dir_all(&path).map_err(|e| format!("{}: {e}", path.display()))?;
@@ -123,11 +144,14 @@ impl StagingDir {
     pub fn commit(mut self) -> Result<PathBuf, String> {
         if self.target.exists() {
             let old = self.path.with_extension("old");
-            std::fs::rename(&self.target, &old).map_err(|e| format!("{}: {e}", self.target.display()))?;
-            std::fs::rename(&self.path, &self.target).map_err(|e| format!("{}: {e}", self.target.display()))?;
+            std::fs::rename(&self.target, &old)
+                .map_err(|e| format!("{}: {e}", self.target.display()))?;
+            std::fs::rename(&self.path, &self.target)
+                .map_err(|e| format!("{}: {e}", self.target.display()))?;
             let _ = std::fs::remove_dir_all(&old);
         } else {
-            std::fs::rename(&self.path, &self.target).map_err(|e| format!("{}: {e}", self.target.display()))?;
+            std::fs::rename(&self.path, &self.target)
+                .map_err(|e| format!("{}: {e}", self.target.display()))?;
         }
         self.committed = true;
         Ok(self.target.clone())
@@ -144,7 +168,10 @@ impl Drop for StagingDir {
 
 /// Writes the result tables of one run into `dir` and returns their summary object
 /// (`{"<name>": [rows...]}` for tables small enough).
-pub fn write_results(dir: &Path, results: &[(String, Table)]) -> Result<Map<String, Value>, String> {
+pub fn write_results(
+    dir: &Path,
+    results: &[(String, Table)],
+) -> Result<Map<String, Value>, String> {
     std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
     let mut summary = Map::new();
     for (name, table) in results {

@@ -56,7 +56,8 @@ pub fn plan_pipeline(
 
     for sc in &config.stages {
         let Some(factory) = registry.get(&sc.kind) else {
-            let mut d = Diagnostic::new(format!("unknown stage type `{}`", sc.kind)).at(&src, sc.kind_span.clone());
+            let mut d = Diagnostic::new(format!("unknown stage type `{}`", sc.kind))
+                .at(&src, sc.kind_span.clone());
             d = match did_you_mean(&sc.kind, registry.kinds()) {
                 Some(s) => d.label(format!("did you mean `{s}`?")),
                 None => d.note("`sagnac stages` lists the stage types"),
@@ -77,7 +78,10 @@ pub fn plan_pipeline(
         match factory.create(&sc.params, ctx) {
             Ok(stage) => created.push(Some(stage)),
             Err(errs) => {
-                errors.extend(errs.into_iter().map(|e| param_diagnostic(sc, doc, &e, &src)));
+                errors.extend(
+                    errs.into_iter()
+                        .map(|e| param_diagnostic(sc, doc, &e, &src)),
+                );
                 created.push(None);
             }
         }
@@ -94,8 +98,11 @@ pub fn plan_pipeline(
     for keep in &config.keep {
         match config.stages.iter().position(|s| s.id == keep.stage) {
             None => errors.push(
-                Diagnostic::new(format!("`[results] keep` names unknown stage `{}`", keep.stage))
-                    .at(&src, keep.span.clone()),
+                Diagnostic::new(format!(
+                    "`[results] keep` names unknown stage `{}`",
+                    keep.stage
+                ))
+                .at(&src, keep.span.clone()),
             ),
             Some(i) => {
                 if let Some(doc) = docs[i]
@@ -190,7 +197,11 @@ pub fn plan_pipeline(
     })
 }
 
-fn check_param_keys(sc: &StageConfig, doc: &StageDoc, src: &crate::diagnostic::SourceFile) -> Vec<Diagnostic> {
+fn check_param_keys(
+    sc: &StageConfig,
+    doc: &StageDoc,
+    src: &crate::diagnostic::SourceFile,
+) -> Vec<Diagnostic> {
     let mut errors = Vec::new();
     let known: Vec<&str> = doc.params.iter().map(|p| p.name.as_str()).collect();
     for key in sc.params.keys() {
@@ -211,8 +222,18 @@ fn check_param_keys(sc: &StageConfig, doc: &StageDoc, src: &crate::diagnostic::S
             errors.push(d);
         }
     }
+    // A misspelt required parameter is reported once, as the unknown key with its suggestion.
+    let misspelt: Vec<&str> = sc
+        .params
+        .keys()
+        .filter(|k| !known.contains(k))
+        .filter_map(|k| did_you_mean(k, known.iter().copied()))
+        .collect();
     for p in &doc.params {
-        if p.default.is_none() && !sc.params.table.contains_key(&p.name) {
+        if p.default.is_none()
+            && !sc.params.table.contains_key(&p.name)
+            && !misspelt.contains(&p.name.as_str())
+        {
             errors.push(
                 Diagnostic::new(format!(
                     "stage `{}` ({}) is missing parameter `{}`",
@@ -235,7 +256,11 @@ fn param_diagnostic(
     let top = e.path.split(['.', '[']).next().unwrap_or("");
     let mut d = Diagnostic::new(format!(
         "invalid parameter{} for stage `{}` ({}): {}",
-        if e.path.is_empty() { String::new() } else { format!(" `{}`", e.path) },
+        if e.path.is_empty() {
+            String::new()
+        } else {
+            format!(" `{}`", e.path)
+        },
         sc.id,
         doc.kind,
         e.message
@@ -247,7 +272,11 @@ fn param_diagnostic(
     d
 }
 
-fn plan_diagnostic(sc: &StageConfig, e: &PlanError, src: &crate::diagnostic::SourceFile) -> Diagnostic {
+fn plan_diagnostic(
+    sc: &StageConfig,
+    e: &PlanError,
+    src: &crate::diagnostic::SourceFile,
+) -> Diagnostic {
     let span = match e.param() {
         Some(p) => sc.params.span_of(p),
         None => sc.kind_span.clone(),
@@ -279,7 +308,11 @@ fn result_refs(config: &PipelineConfig, stages: &[PlannedStage], graph: &Graph) 
         if let Some(node) = stages.iter().position(|s| s.id == keep.stage) {
             let port = match &keep.port {
                 None => 0,
-                Some(p) => stages[node].port_names.iter().position(|x| x == p).unwrap_or(0),
+                Some(p) => stages[node]
+                    .port_names
+                    .iter()
+                    .position(|x| x == p)
+                    .unwrap_or(0),
             };
             if !out.iter().any(|r| r.node == node && r.port == port) {
                 out.push(ResultRef {
@@ -295,7 +328,11 @@ fn result_refs(config: &PipelineConfig, stages: &[PlannedStage], graph: &Graph) 
 }
 
 /// Backward pass: what each output port must provide.
-fn demand(stages: &[PlannedStage], graph: &Graph, results: &[ResultRef]) -> Vec<Vec<Option<BTreeSet<String>>>> {
+fn demand(
+    stages: &[PlannedStage],
+    graph: &Graph,
+    results: &[ResultRef],
+) -> Vec<Vec<Option<BTreeSet<String>>>> {
     let mut demand: Vec<Vec<Option<BTreeSet<String>>>> = stages
         .iter()
         .map(|s| vec![Some(BTreeSet::new()); s.port_names.len()])
@@ -305,15 +342,24 @@ fn demand(stages: &[PlannedStage], graph: &Graph, results: &[ResultRef]) -> Vec<
     }
     for &node in graph.order.iter().rev() {
         let own: Vec<Option<BTreeSet<String>>> = demand[node].clone();
-        let downstream_all: Option<BTreeSet<String>> = own.iter().try_fold(BTreeSet::new(), |mut acc, d| {
-            acc.extend(d.as_ref()?.iter().cloned());
-            Some(acc)
-        });
+        let downstream_all: Option<BTreeSet<String>> =
+            own.iter().try_fold(BTreeSet::new(), |mut acc, d| {
+                acc.extend(d.as_ref()?.iter().cloned());
+                Some(acc)
+            });
         for (slot, e) in stages[node].inputs.iter().enumerate() {
-            let need = stages[node].plan.needs.get(slot).cloned().unwrap_or_default();
+            let need = stages[node]
+                .plan
+                .needs
+                .get(slot)
+                .cloned()
+                .unwrap_or_default();
             let want: Option<BTreeSet<String>> = match need {
                 Needs::All => None,
-                Needs::Columns { columns, passthrough } => {
+                Needs::Columns {
+                    columns,
+                    passthrough,
+                } => {
                     let mut set: BTreeSet<String> = columns.into_iter().collect();
                     if passthrough {
                         match &downstream_all {

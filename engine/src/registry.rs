@@ -93,7 +93,11 @@ impl StageDoc {
 /// Makes stages of one type.
 pub trait StageFactory: Send + Sync + Debug {
     fn doc(&self) -> &StageDoc;
-    fn create(&self, params: &StageParams, ctx: &CreateCtx) -> Result<Box<dyn Stage>, Vec<ParamError>>;
+    fn create(
+        &self,
+        params: &StageParams,
+        ctx: &CreateCtx,
+    ) -> Result<Box<dyn Stage>, Vec<ParamError>>;
 }
 
 /// Deserialises a stage's parameter table into its typed `Params` struct; on failure the
@@ -122,7 +126,8 @@ pub fn parse_params<P: DeserializeOwned>(params: &StageParams) -> Result<P, Para
     })
 }
 
-type Constructor<P> = dyn Fn(P, &CreateCtx) -> Result<Box<dyn Stage>, Vec<ParamError>> + Send + Sync;
+type Constructor<P> =
+    dyn Fn(P, &CreateCtx) -> Result<Box<dyn Stage>, Vec<ParamError>> + Send + Sync;
 
 /// A factory from a typed `Params` struct (serde) and a constructor.
 pub struct TypedFactory<P> {
@@ -153,7 +158,11 @@ impl<P: DeserializeOwned + 'static> StageFactory for TypedFactory<P> {
         &self.doc
     }
 
-    fn create(&self, params: &StageParams, ctx: &CreateCtx) -> Result<Box<dyn Stage>, Vec<ParamError>> {
+    fn create(
+        &self,
+        params: &StageParams,
+        ctx: &CreateCtx,
+    ) -> Result<Box<dyn Stage>, Vec<ParamError>> {
         let p = parse_params::<P>(params).map_err(|e| vec![e])?;
         (self.make)(p, ctx)
     }
@@ -182,7 +191,11 @@ impl Registry {
     }
 
     /// Registers a factory from a named origin (`built-in` or a plugin path).
-    pub fn register_from(&mut self, factory: Arc<dyn StageFactory>, origin: &str) -> Result<(), DuplicateStage> {
+    pub fn register_from(
+        &mut self,
+        factory: Arc<dyn StageFactory>,
+        origin: &str,
+    ) -> Result<(), DuplicateStage> {
         let kind = factory.doc().kind.clone();
         if self.factories.contains_key(&kind) {
             return Err(DuplicateStage(kind));

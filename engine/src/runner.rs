@@ -86,7 +86,11 @@ pub fn prepare(
     registry: &Registry,
     offline: bool,
 ) -> Result<PlannedPipeline, Diagnostics> {
-    let unset = if offline { UnsetVars::Keep } else { UnsetVars::Error };
+    let unset = if offline {
+        UnsetVars::Keep
+    } else {
+        UnsetVars::Error
+    };
     let config: PipelineConfig = load_pipeline(pipeline, sets, unset)?;
     let ctx = CreateCtx {
         offline,
@@ -104,7 +108,11 @@ fn thread_pool(threads: usize) -> Result<rayon::ThreadPool, RunFailure> {
 }
 
 /// Runs a pipeline as the request says.
-pub fn run(req: &RunRequest, registry: &Registry, progress: &dyn Progress) -> Result<RunReport, RunFailure> {
+pub fn run(
+    req: &RunRequest,
+    registry: &Registry,
+    progress: &dyn Progress,
+) -> Result<RunReport, RunFailure> {
     // Plan the first (or only) file up front: a pipeline that is invalid for reasons that do
     // not depend on the data fails the whole command with exit code 2.
     let first = req.inputs.first().map(PathBuf::as_path);
@@ -129,14 +137,20 @@ pub fn run(req: &RunRequest, registry: &Registry, progress: &dyn Progress) -> Re
             "warnings": output.warnings,
         });
         write_json(&staging.path.join("summary.json"), &summary).map_err(RunFailure::Failed)?;
-        output.commit_files().map_err(|e| RunFailure::Failed(e.to_string()))?;
+        output
+            .commit_files()
+            .map_err(|e| RunFailure::Failed(e.to_string()))?;
         let out_dir = staging.commit().map_err(RunFailure::Failed)?;
         let files = vec![FileOutcome {
             input: req.inputs.first().cloned(),
             outcome: Ok(std::mem::take(&mut output.results)),
             warnings: std::mem::take(&mut output.warnings),
         }];
-        return Ok(RunReport { summary, files, out_dir });
+        return Ok(RunReport {
+            summary,
+            files,
+            out_dir,
+        });
     }
 
     // Batch. A problem that no input file can fix (a TOML or stage-type error) is invalid for
@@ -155,9 +169,15 @@ pub fn run(req: &RunRequest, registry: &Registry, progress: &dyn Progress) -> Re
             .zip(&dirs)
             .map(|(input, dir)| {
                 let one = || -> Result<(RunOutput, Map<String, Value>), String> {
-                    let planned = prepare(&req.pipeline, &sets_for(req, Some(input)), registry, false)
-                        .map_err(|d| d.to_string())?;
-                    run_planned(&planned, std::slice::from_ref(input), &staging.path.join(dir), progress)
+                    let planned =
+                        prepare(&req.pipeline, &sets_for(req, Some(input)), registry, false)
+                            .map_err(|d| d.to_string())?;
+                    run_planned(
+                        &planned,
+                        std::slice::from_ref(input),
+                        &staging.path.join(dir),
+                        progress,
+                    )
                 };
                 match one() {
                     Ok((mut output, results)) => {
@@ -205,10 +225,15 @@ pub fn run(req: &RunRequest, registry: &Registry, progress: &dyn Progress) -> Re
     let summary = json!({ "pipeline": pipeline_name, "files": entries });
     write_json(&staging.path.join("summary.json"), &summary).map_err(RunFailure::Failed)?;
     for o in &mut outputs {
-        o.commit_files().map_err(|e| RunFailure::Failed(e.to_string()))?;
+        o.commit_files()
+            .map_err(|e| RunFailure::Failed(e.to_string()))?;
     }
     let out_dir = staging.commit().map_err(RunFailure::Failed)?;
-    Ok(RunReport { summary, files, out_dir })
+    Ok(RunReport {
+        summary,
+        files,
+        out_dir,
+    })
 }
 
 fn run_planned(
@@ -217,7 +242,13 @@ fn run_planned(
     dir: &Path,
     progress: &dyn Progress,
 ) -> Result<(RunOutput, Map<String, Value>), String> {
-    let mut output = execute(planned, inputs, planned.config.settings.batch_rows, progress).map_err(|e| e.to_string())?;
+    let mut output = execute(
+        planned,
+        inputs,
+        planned.config.settings.batch_rows,
+        progress,
+    )
+    .map_err(|e| e.to_string())?;
     match write_results(dir, &output.results) {
         Ok(summary) => Ok((output, summary)),
         Err(e) => {

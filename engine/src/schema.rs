@@ -53,7 +53,11 @@ pub fn with_metadata(schema: &Schema, key: &str, value: &str) -> SchemaRef {
     let mut md = schema.metadata().clone();
     md.insert(key.to_owned(), value.to_owned());
     Arc::new(Schema::new_with_metadata(
-        schema.fields().iter().map(|f| f.as_ref().clone()).collect::<Vec<_>>(),
+        schema
+            .fields()
+            .iter()
+            .map(|f| f.as_ref().clone())
+            .collect::<Vec<_>>(),
         md,
     ))
 }

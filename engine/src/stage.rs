@@ -86,6 +86,45 @@ pub struct ExecCtx<'a> {
     pub(crate) staged: &'a Mutex<Vec<(PathBuf, PathBuf)>>,
 }
 
+/// Where the warnings and staged files of an [`ExecCtx`] are collected.
+#[derive(Debug, Default)]
+pub struct CtxSinks {
+    warnings: Mutex<Vec<String>>,
+    staged: Mutex<Vec<(PathBuf, PathBuf)>>,
+}
+
+impl CtxSinks {
+    /// The warnings recorded so far.
+    pub fn warnings(&self) -> Vec<String> {
+        self.warnings.lock().expect("warnings lock").clone()
+    }
+
+    /// Files staged so far as (temporary path, target).
+    pub fn staged(&self) -> Vec<(PathBuf, PathBuf)> {
+        self.staged.lock().expect("staged lock").clone()
+    }
+}
+
+impl<'a> ExecCtx<'a> {
+    /// A context for running one stage outside a pipeline (tests, plugin hosts).
+    pub fn new(
+        stage_id: &'a str,
+        batch_rows: usize,
+        demand: Vec<Option<BTreeSet<String>>>,
+        protected: &'a [PathBuf],
+        sinks: &'a CtxSinks,
+    ) -> Self {
+        Self {
+            stage_id,
+            batch_rows,
+            demand,
+            protected,
+            warnings: &sinks.warnings,
+            staged: &sinks.staged,
+        }
+    }
+}
+
 impl ExecCtx<'_> {
     /// Records a warning for the run report.
     pub fn warn(&self, message: impl Into<String>) {
@@ -105,7 +144,8 @@ impl ExecCtx<'_> {
     /// A temporary path to write `target` to; the engine renames it into place only if the
     /// whole run succeeds, so a failed run leaves no partial file.
     pub fn stage_file(&self, target: &Path) -> Result<PathBuf, StageError> {
-        let target_abs = std::path::absolute(target).map_err(|e| StageError::io(target.display(), e))?;
+        let target_abs =
+            std::path::absolute(target).map_err(|e| StageError::io(target.display(), e))?;
         for p in self.protected {
             if std::path::absolute(p).is_ok_and(|a| a == target_abs) {
                 return Err(StageError::data(format!(

@@ -164,7 +164,10 @@ mod tests {
         assert_eq!(t.num_rows(), 10);
         assert_eq!(t.f64_values("b").unwrap()[9], 9.0);
         let first = t.batches()[0].column(0).to_data();
-        assert_eq!(first.buffers()[0].as_ptr(), a.to_data().buffers()[0].as_ptr());
+        assert_eq!(
+            first.buffers()[0].as_ptr(),
+            a.to_data().buffers()[0].as_ptr()
+        );
         assert_eq!(t.column("a").unwrap().len(), 10);
     }
 }

@@ -5,4 +5,31 @@
 //! work lives in [`kernels`] as plain slice functions; the stage modules adapt them to Arrow
 //! tables and typed parameters.
 
+pub mod columns;
+pub mod io;
 pub mod kernels;
+pub mod noise;
+pub mod signal;
+pub mod units;
+
+use sagnac_engine::Registry;
+use sagnac_engine::registry::DuplicateStage;
+
+/// Registers every built-in stage.
+pub fn register_all(registry: &mut Registry) -> Result<(), DuplicateStage> {
+    registry.register(io::read::factory())?;
+    registry.register(io::write::factory())?;
+    registry.register(io::simulate::factory())?;
+    registry.register(signal::scale::factory())?;
+    registry.register(signal::average::factory())?;
+    registry.register(noise::allan::factory())?;
+    registry.register(noise::allan_fit::factory())?;
+    Ok(())
+}
+
+/// A registry with every built-in stage.
+pub fn builtin_registry() -> Registry {
+    let mut r = Registry::new();
+    register_all(&mut r).expect("built-in stage names are unique");
+    r
+}

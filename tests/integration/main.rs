@@ -1,1 +1,7 @@
+//! The one integration-test harness: tests through the real `sagnac` binary and through the
+//! library on simulated recordings.
 
+mod arw_dithered;
+mod cli_run;
+mod cli_validate;
+mod common;

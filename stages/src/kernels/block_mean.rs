@@ -107,7 +107,11 @@ mod tests {
         let mut out = Vec::new();
         block_means(&values, &b, &mut out);
         for (k, m) in out.iter().enumerate() {
-            let members: Vec<f64> = index.iter().filter(|&&i| i / 5 == k as u64).map(|&i| i as f64).collect();
+            let members: Vec<f64> = index
+                .iter()
+                .filter(|&&i| i / 5 == k as u64)
+                .map(|&i| i as f64)
+                .collect();
             assert_eq!(*m, members.iter().sum::<f64>() / members.len() as f64);
         }
     }

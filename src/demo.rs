@@ -1,0 +1,112 @@
+//! `sagnac demo`: simulate a 2-hour dithered recording, run the dithered ARW recipe on it and
+//! print recovered against injected ARW per gyro.
+
+use std::path::Path;
+use std::process::ExitCode;
+
+use arrow::array::{AsArray, Float64Array};
+use sagnac_engine::Registry;
+use sagnac_engine::exec::NoProgress;
+use sagnac_engine::runner::{RunRequest, run as run_pipeline};
+
+use crate::simulate_cmd::{preset, write_recording};
+
+/// The recipe the demo runs (the same file as `pipelines/arw_dithered.toml`).
+const RECIPE: &str = include_str!("../pipelines/arw_dithered.toml");
+/// Seed of the demo recording.
+const DEMO_SEED: u64 = 20_191_104;
+
+pub fn run(registry: &Registry, out: &Path) -> ExitCode {
+    match demo(registry, out) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::from(1)
+        }
+    }
+}
+
+fn demo(registry: &Registry, out: &Path) -> Result<(), String> {
+    let start = std::time::Instant::now();
+    if out.exists() && !out.join("arw_dithered.toml").is_file() {
+        return Err(format!(
+            "{} exists and is not a sagnac demo directory; choose another --out",
+            out.display()
+        ));
+    }
+    std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
+    let mut params = preset("dithered").expect("preset exists");
+    params.seed = DEMO_SEED;
+    let recording = out.join("recording.parquet");
+    eprintln!(
+        "simulating {} s of dithered-mode data at 200 Hz (seed {DEMO_SEED}) ...",
+        params.duration_s
+    );
+    let truth = write_recording(&params, &recording)?;
+    let recipe = out.join("arw_dithered.toml");
+    std::fs::write(&recipe, RECIPE).map_err(|e| format!("{}: {e}", recipe.display()))?;
+    eprintln!("running {} ...", recipe.display());
+    let req = RunRequest {
+        pipeline: recipe,
+        inputs: vec![recording.clone()],
+        sets: Vec::new(),
+        out: out.join("results"),
+        threads: None,
+    };
+    let report = run_pipeline(&req, registry, &NoProgress).map_err(|e| e.to_string())?;
+    let results = report.files[0].outcome.as_ref().map_err(Clone::clone)?;
+    let fit = &results
+        .iter()
+        .find(|(n, _)| n == "fit")
+        .ok_or("the recipe has no `fit` result")?
+        .1;
+    let b = fit.to_batch().map_err(|e| e.to_string())?;
+    let col = |name: &str| -> Result<Float64Array, String> {
+        Ok(b.column_by_name(name)
+            .ok_or_else(|| format!("`fit` has no column `{name}`"))?
+            .as_primitive::<arrow::datatypes::Float64Type>()
+            .clone())
+    };
+    let channel = b
+        .column_by_name("channel")
+        .ok_or("no channel")?
+        .as_string::<i32>()
+        .clone();
+    let (n, n_err, q) = (col("N")?, col("N_err")?, col("Q")?);
+    println!(
+        "ARW of three RLGs in dithered mode, {} h at 200 Hz, 1-s averages, weighted NNLS Allan fit",
+        params.duration_s / 3600.0
+    );
+    println!();
+    println!(
+        "  gyro    injected N      recovered N (1 sigma)        error   in 3 sigma   Q [arcsec] (S/sqrt(12))"
+    );
+    println!("          [deg/sqrt(h)]   [deg/sqrt(h)]");
+    for i in 0..b.num_rows() {
+        let injected = truth.arw_deg_rth[i];
+        let err = n.value(i) - injected;
+        println!(
+            "  {:6}  {:<14.6}  {:.6} +- {:.6}       {:+6.1} %   {:<10}   {:.3} ({:.3})",
+            channel.value(i),
+            injected,
+            n.value(i),
+            n_err.value(i),
+            100.0 * err / injected,
+            if err.abs() <= 3.0 * n_err.value(i) {
+                "yes"
+            } else {
+                "NO"
+            },
+            q.value(i),
+            truth.pulse_weight_arcsec[i] / 12f64.sqrt(),
+        );
+    }
+    println!();
+    println!("recording: {}", recording.display());
+    println!(
+        "results:   {} (Allan deviation in adev.parquet, fit in fit.parquet)",
+        report.out_dir.display()
+    );
+    println!("finished in {:.1} s", start.elapsed().as_secs_f64());
+    Ok(())
+}

@@ -1,0 +1,9 @@
+//! Sources and sinks: recordings in Parquet and CSV, tables to files, and the simulator.
+
+mod common;
+pub mod read;
+pub mod recording;
+pub mod simulate;
+#[cfg(test)]
+mod testutil;
+pub mod write;

@@ -1,0 +1,291 @@
+//! `simulate`: a source stage producing a recording (methods.md section 9) and its truth.
+
+use sagnac_engine::{
+    CreateCtx, ExecCtx, ParamDoc, ParamError, PlanError, PortDoc, Stage, StageDoc, StageError,
+    StagePlan, Table, TypedFactory,
+};
+
+use crate::io::recording::{recording_schema, recording_table, truth_schema, truth_table};
+use crate::kernels::simulate::{SimParams, simulate};
+
+/// Parameter docs: (name, type, unit, doc). The defaults come from `SimParams::default()`.
+const PARAMS: &[(&str, &str, &str, &str)] = &[
+    (
+        "seed",
+        "integer",
+        "",
+        "seed of every random draw; same seed, same recording",
+    ),
+    ("duration_s", "float", "s", "record length"),
+    ("sample_rate_hz", "float", "Hz", "IMU sample rate"),
+    ("latitude_deg", "float", "deg", "site latitude"),
+    ("height_m", "float", "m", "site height (gravity only)"),
+    (
+        "mode",
+        "\"dithered\" | \"rate_biased\"",
+        "",
+        "gyro mode: metadata and the mode's defaults (ARW, harmonics, ripple, trend)",
+    ),
+    (
+        "description",
+        "string",
+        "",
+        "file description; empty = generated",
+    ),
+    (
+        "pulse_weight_arcsec",
+        "[float; 3]",
+        "arcsec",
+        "angle of one pulse per gyro",
+    ),
+    (
+        "arw_deg_rth",
+        "[float; 3]",
+        "deg/sqrt(h)",
+        "angle random walk per gyro (default: 0.0010 dithered, 0.00033 rate-biased)",
+    ),
+    (
+        "bias_deg_h",
+        "[float; 3]",
+        "deg/h",
+        "constant bias per gyro",
+    ),
+    (
+        "bias_instability_deg_h",
+        "[float; 3]",
+        "deg/h",
+        "bias instability per gyro",
+    ),
+    (
+        "bias_instability_tau_s",
+        "float",
+        "s",
+        "Gauss-Markov correlation time",
+    ),
+    (
+        "bias_instability_model",
+        "\"gauss_markov\" | \"flicker\"",
+        "",
+        "bias-instability process",
+    ),
+    (
+        "rrw_deg_h_rth",
+        "[float; 3]",
+        "deg/h/sqrt(h)",
+        "rate random walk per gyro",
+    ),
+    (
+        "temperature_trend",
+        "bool",
+        "",
+        "temperature rise and bias trend (default: on for rate-biased, off for dithered)",
+    ),
+    (
+        "trend_amplitude_deg_h",
+        "[float; 3]",
+        "deg/h",
+        "exponential part of the bias trend",
+    ),
+    (
+        "trend_slope_deg_h",
+        "[float; 3]",
+        "deg/h",
+        "linear part of the bias trend over the run",
+    ),
+    (
+        "temperature_start_degc",
+        "float",
+        "degC",
+        "temperature at t = 0",
+    ),
+    ("temperature_rise_degc", "float", "degC", "temperature rise"),
+    ("thermal_tau_s", "float", "s", "thermal time constant"),
+    (
+        "harmonics",
+        "[{ k, amplitude_deg_h = [3], phase_rad = [3] }]",
+        "deg/h",
+        "periodic errors amp*sin(k theta + phase) (default: none dithered; k = 1..12, 0.1/k deg/h rate-biased)",
+    ),
+    (
+        "rate_ripple",
+        "[{ k, rho, phase_rad }]",
+        "",
+        "turntable rate ripple (default: none dithered; rho_1 = 2e-5, rho_2 = 1e-5 rate-biased)",
+    ),
+    (
+        "sf_error_ppm",
+        "[float; 3]",
+        "ppm",
+        "b'-frame scale-factor errors",
+    ),
+    (
+        "misalignment_arcsec",
+        "[float; 5]",
+        "arcsec",
+        "b'-frame misalignments g_xz, g_yx, g_yz, g_zx, g_zy",
+    ),
+    (
+        "bprime_bias_deg_h",
+        "[float; 3]",
+        "deg/h",
+        "b'-frame biases",
+    ),
+    (
+        "rest_s",
+        "float",
+        "s",
+        "rest at the start before any motion",
+    ),
+    (
+        "max_accel_deg_s2",
+        "float",
+        "deg/s^2",
+        "table acceleration of the ramps",
+    ),
+    ("inner_start_deg", "float", "deg", "inner angle at t = 0"),
+    (
+        "inner_rate_deg_s",
+        "float",
+        "deg/s",
+        "unidirectional inner rate after rest and spin-up; 0 = at rest",
+    ),
+    (
+        "inner_schedule",
+        "[{ rate_deg_s, duration_s }]",
+        "",
+        "inner-axis rate schedule (overrides inner_rate_deg_s)",
+    ),
+    (
+        "outer_angle_deg",
+        "float",
+        "deg",
+        "outer angle (lock angle); 0 = inner axis vertical",
+    ),
+    (
+        "outer_schedule",
+        "[{ rate_deg_s, duration_s }]",
+        "",
+        "outer-axis rate schedule; empty = locked",
+    ),
+    (
+        "delay_s",
+        "float",
+        "s",
+        "turntable record lag: the angle of row n is the angle at time[n] - delay",
+    ),
+    (
+        "encoder_resolution_deg",
+        "float",
+        "deg",
+        "reported angles are rounded to it",
+    ),
+    ("encoder_noise_deg", "float", "deg", "white encoder noise"),
+    ("accelerometers", "bool", "", "write acc_x/y/z columns"),
+    (
+        "acc_vrw_ug_rthz",
+        "float",
+        "ug/sqrt(Hz)",
+        "velocity random walk",
+    ),
+    (
+        "acc_quantum_m_s",
+        "float",
+        "m/s",
+        "accelerometer velocity quantum",
+    ),
+    ("acc_bias_ug", "[float; 3]", "ug", "accelerometer biases"),
+    (
+        "dropped_rows",
+        "[integer]",
+        "",
+        "rows removed from the output (lost samples)",
+    ),
+    (
+        "drop_rate_per_hour",
+        "float",
+        "1/h",
+        "random lost samples per hour",
+    ),
+];
+
+fn param_docs() -> Vec<ParamDoc> {
+    let defaults = toml::Table::try_from(SimParams::default()).unwrap_or_default();
+    PARAMS
+        .iter()
+        .map(|(name, ty, unit, doc)| {
+            let default = defaults
+                .get(*name)
+                .map_or_else(|| "mode default".to_owned(), ToString::to_string);
+            let p = ParamDoc::optional(name, ty, &default, doc);
+            if unit.is_empty() { p } else { p.unit(unit) }
+        })
+        .collect()
+}
+
+pub fn factory() -> TypedFactory<SimParams> {
+    let doc = StageDoc {
+        kind: "simulate".into(),
+        summary: "Simulated RLG turntable recording (three tilted gyros, pulses, turntable angles) with its truth.".into(),
+        params: param_docs(),
+        inputs: vec![],
+        optional_inputs: 0,
+        outputs: vec![
+            PortDoc::new("main", "the recording, in the recording format (time, gyro_x/y/z pulses, acc, angles, temperature)"),
+            PortDoc::new("truth", "one row per gyro with the injected values; all of them as JSON in schema metadata `truth_json`"),
+        ],
+        example: "[stages.sim]\ntype = \"simulate\"\nparams = { seed = 1, duration_s = 7200, mode = \"dithered\" }\n".into(),
+    };
+    TypedFactory::new(doc, |p: SimParams, _ctx: &CreateCtx| {
+        // Run the parameter checks now, on a one-sample record, so a bad value is a plan error.
+        let mut probe = p.clone();
+        probe.duration_s = 1.0 / p.sample_rate_hz.max(1e-9);
+        probe.dropped_rows.clear();
+        if let Err(e) = simulate(&probe) {
+            return Err(vec![ParamError::new("", e.to_string())]);
+        }
+        Ok(Box::new(Simulate { params: p }) as Box<dyn Stage>)
+    })
+}
+
+#[derive(Debug)]
+pub struct Simulate {
+    params: SimParams,
+}
+
+impl Stage for Simulate {
+    fn plan(&self, _inputs: &[arrow::datatypes::SchemaRef]) -> Result<StagePlan, PlanError> {
+        let mut probe = self.params.clone();
+        probe.duration_s = 1.0 / probe.sample_rate_hz;
+        probe.dropped_rows.clear();
+        probe.drop_rate_per_hour = 0.0;
+        let rec = simulate(&probe).map_err(|e| PlanError::invalid(e.to_string()))?;
+        Ok(StagePlan::new(vec![
+            recording_schema(&rec.metadata, self.params.accelerometers),
+            truth_schema(),
+        ]))
+    }
+
+    fn run(&self, _inputs: &[Table], ctx: &ExecCtx) -> Result<Vec<Table>, StageError> {
+        let rec = simulate(&self.params).map_err(|e| StageError::data(e.to_string()))?;
+        let (table, truth) = recording_table(rec, ctx.batch_rows)?;
+        Ok(vec![table, truth_table(&truth)?])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_sim_parameter_is_documented() {
+        let defaults = serde_json::to_value(SimParams::default()).unwrap();
+        let keys: Vec<&String> = defaults.as_object().unwrap().keys().collect();
+        for k in &keys {
+            assert!(
+                PARAMS.iter().any(|p| p.0 == k.as_str()),
+                "undocumented simulate parameter `{k}`"
+            );
+        }
+        assert_eq!(keys.len(), PARAMS.len());
+    }
+}

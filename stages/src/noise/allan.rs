@@ -1,0 +1,288 @@
+//! `allan`: overlapping Allan deviation of rate columns or of angle (phase) columns, with
+//! chi-square confidence bounds from the equivalent degrees of freedom.
+
+use std::sync::Arc;
+
+use arrow::array::{ArrayRef, StringArray, UInt64Array};
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use rayon::prelude::*;
+use sagnac_engine::schema::{field, sample_rate};
+use sagnac_engine::table::f64_array;
+use sagnac_engine::{
+    CreateCtx, ExecCtx, Needs, ParamDoc, ParamError, PlanError, PortDoc, Stage, StageDoc,
+    StageError, StagePlan, Table, TypedFactory,
+};
+use serde::Deserialize;
+
+use crate::columns::{numeric_columns, unit_in};
+use crate::kernels::allan::{
+    TauGrid, averaging_factors, confidence_interval, edf_greenhall, oadev_at, phase_from_rate,
+};
+use crate::units::{Kind, Unit};
+
+/// One output row: channel, point, lower and upper bound.
+type Row = (String, crate::kernels::allan::AllanPoint, f64, f64);
+
+/// How the taus are chosen.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(untagged)]
+pub enum TausParam {
+    Named(String),
+    PerDecade { per_decade: u32 },
+    List(Vec<f64>),
+}
+
+impl TausParam {
+    fn grid(&self) -> Result<TauGrid, String> {
+        Ok(match self {
+            Self::Named(s) => match s.as_str() {
+                "octave" => TauGrid::Octave,
+                "decade" => TauGrid::Decade,
+                "all" => TauGrid::All,
+                other => {
+                    return Err(format!(
+                        "unknown tau grid `{other}`; use \"octave\", \"decade\", \"all\", {{ per_decade = N }} or a list of taus in seconds"
+                    ));
+                }
+            },
+            Self::PerDecade { per_decade } if *per_decade > 0 => TauGrid::PerDecade(*per_decade),
+            Self::PerDecade { .. } => return Err("`per_decade` must be at least 1".into()),
+            Self::List(v) if v.is_empty() => return Err("the list of taus is empty".into()),
+            Self::List(v) => TauGrid::Explicit(v.clone()),
+        })
+    }
+}
+
+/// Whether columns are rates (frequency data) or angles (phase data).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum DataKind {
+    /// From the columns' units.
+    #[default]
+    Auto,
+    Rate,
+    Angle,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AllanParams {
+    pub columns: Vec<String>,
+    #[serde(default = "default_taus")]
+    pub taus: TausParam,
+    #[serde(default)]
+    pub data: DataKind,
+    #[serde(default)]
+    pub alpha: i32,
+    #[serde(default = "default_ci")]
+    pub ci: f64,
+}
+
+fn default_taus() -> TausParam {
+    TausParam::Named("octave".into())
+}
+
+fn default_ci() -> f64 {
+    0.683
+}
+
+pub fn factory() -> TypedFactory<AllanParams> {
+    let doc = StageDoc {
+        kind: "allan".into(),
+        summary: "Overlapping Allan deviation per column, with chi-square confidence bounds.".into(),
+        params: vec![
+            ParamDoc::required("columns", "[string]", "rate columns (deg/h, deg/s, ...) or angle columns (phase data)"),
+            ParamDoc::optional(
+                "taus",
+                "\"octave\" | \"decade\" | \"all\" | { per_decade = N } | [float]",
+                "\"octave\"",
+                "averaging times; a list gives taus in seconds, each a whole multiple of the sample time",
+            )
+            .unit("s"),
+            ParamDoc::optional("data", "\"auto\" | \"rate\" | \"angle\"", "\"auto\"", "rate or phase (angle) data; auto decides by the unit"),
+            ParamDoc::optional(
+                "alpha",
+                "integer",
+                "0",
+                "power-law noise exponent for the EDF (0 white FM, -1 flicker FM, -2 random walk FM, 1 flicker PM, 2 white PM)",
+            ),
+            ParamDoc::optional("ci", "float", "0.683", "confidence level of adev_lo..adev_hi"),
+        ],
+        inputs: vec![PortDoc::new("in", "a regularly sampled table")],
+        optional_inputs: 0,
+        outputs: vec![PortDoc::new(
+            "main",
+            "`channel, tau, m, n, adev, adev_lo, adev_hi`: tau in s, m the averaging factor, n the number of terms; deviations in the input's rate unit",
+        )],
+        example: "[stages.adev]\ntype = \"allan\"\ninputs = [\"avg\"]\nparams = { columns = [\"gyro_x\", \"gyro_y\", \"gyro_z\"], taus = \"octave\" }\n".into(),
+    };
+    TypedFactory::new(doc, |p: AllanParams, _ctx: &CreateCtx| {
+        let grid = p
+            .taus
+            .grid()
+            .map_err(|m| vec![ParamError::new("taus", m)])?;
+        if !(p.ci > 0.0 && p.ci < 1.0) {
+            return Err(vec![ParamError::new(
+                "ci",
+                "must lie strictly between 0 and 1",
+            )]);
+        }
+        if !(-4..=2).contains(&p.alpha) {
+            return Err(vec![ParamError::new(
+                "alpha",
+                "must be an integer from -4 to 2",
+            )]);
+        }
+        Ok(Box::new(Allan { params: p, grid }) as Box<dyn Stage>)
+    })
+}
+
+#[derive(Debug)]
+pub struct Allan {
+    params: AllanParams,
+    grid: TauGrid,
+}
+
+/// The output schema of `allan` for a deviation unit (shared with stages that read it).
+pub fn allan_schema(unit: Option<&str>) -> SchemaRef {
+    Arc::new(Schema::new(vec![
+        Field::new("channel", DataType::Utf8, false),
+        field("tau", DataType::Float64, Some("s")),
+        Field::new("m", DataType::UInt64, false),
+        Field::new("n", DataType::UInt64, false),
+        field("adev", DataType::Float64, unit),
+        field("adev_lo", DataType::Float64, unit),
+        field("adev_hi", DataType::Float64, unit),
+    ]))
+}
+
+impl Allan {
+    /// The deviation unit and whether the data are phase.
+    fn resolve(&self, schema: &Schema) -> Result<(Option<String>, bool, f64), PlanError> {
+        let fields = numeric_columns(schema, &self.params.columns, "columns")?;
+        let mut errors = Vec::new();
+        let fs = sample_rate(schema);
+        if fs.is_none() {
+            errors.push(PlanError::invalid(
+                "the input has no sample rate (schema metadata `sample_rate_hz`)",
+            ));
+        }
+        let mut units: Vec<Option<Unit>> = Vec::new();
+        for (i, f) in fields.iter().enumerate() {
+            let param = format!("columns[{i}]");
+            let kinds: &[Kind] = match self.params.data {
+                DataKind::Auto => &[Kind::Rate, Kind::Angle],
+                DataKind::Rate => &[Kind::Rate],
+                DataKind::Angle => &[Kind::Angle, Kind::Pulse],
+            };
+            let has_unit = sagnac_engine::schema::unit_of(f).is_some();
+            if !has_unit && self.params.data != DataKind::Auto {
+                units.push(None);
+                continue;
+            }
+            match unit_in(f, kinds, &param) {
+                Ok(u) => units.push(Some(u)),
+                Err(e) => errors.push(e),
+            }
+        }
+        PlanError::collect(errors)?;
+        let first = units[0];
+        if units.iter().any(|u| *u != first) {
+            return Err(PlanError::invalid(
+                "all columns of one `allan` stage must have the same unit",
+            )
+            .at_param(Some("columns")));
+        }
+        let phase = match (self.params.data, first) {
+            (DataKind::Rate, _) => false,
+            (DataKind::Angle, _) => true,
+            (DataKind::Auto, Some(u)) => u.kind != Kind::Rate,
+            (DataKind::Auto, None) => unreachable!("auto requires units"),
+        };
+        let out_unit = match first {
+            None => None,
+            Some(u) if !phase => Some(u.name.to_owned()),
+            Some(u) => Some(
+                u.per_second()
+                    .map_or_else(|| format!("{}/s", u.name), |r| r.name.to_owned()),
+            ),
+        };
+        Ok((out_unit, phase, 1.0 / fs.expect("checked")))
+    }
+}
+
+impl Stage for Allan {
+    fn plan(&self, inputs: &[SchemaRef]) -> Result<StagePlan, PlanError> {
+        let (unit, _, _) = self.resolve(&inputs[0])?;
+        Ok(StagePlan::new(vec![allan_schema(unit.as_deref())])
+            .needs(vec![Needs::Columns {
+                columns: self.params.columns.clone(),
+                passthrough: false,
+            }])
+            .whole_series())
+    }
+
+    fn run(&self, inputs: &[Table], ctx: &ExecCtx) -> Result<Vec<Table>, StageError> {
+        let input = &inputs[0];
+        let (unit, phase_data, tau0) = self
+            .resolve(input.schema())
+            .map_err(|e| StageError::Internal(e.to_string()))?;
+        let per_channel: Vec<Result<Vec<Row>, StageError>> = self
+            .params
+            .columns
+            .par_iter()
+            .map(|c| {
+                let values = input.f64_values(c)?;
+                if let Some(row) = values.iter().position(|v| !v.is_finite()) {
+                    return Err(StageError::data(format!(
+                        "column `{c}` has a non-finite value at row {row}"
+                    )));
+                }
+                let phase = if phase_data {
+                    let x0 = values.first().copied().unwrap_or(0.0);
+                    values.iter().map(|v| v - x0).collect()
+                } else {
+                    let mut p = Vec::with_capacity(values.len() + 1);
+                    phase_from_rate(&values, tau0, &mut p);
+                    p
+                };
+                let ms = averaging_factors(&self.grid, phase.len(), tau0)
+                    .map_err(|e| StageError::data(format!("column `{c}`: {e}")))?;
+                let points = oadev_at(&phase, &ms, tau0);
+                Ok(points
+                    .into_iter()
+                    .map(|p| {
+                        let edf =
+                            edf_greenhall(self.params.alpha, 2, p.m, phase.len(), true, false);
+                        let (lo, hi) = confidence_interval(p.adev, edf, self.params.ci);
+                        (c.clone(), p, lo, hi)
+                    })
+                    .collect())
+            })
+            .collect();
+        let mut rows = Vec::new();
+        for r in per_channel {
+            rows.extend(r?);
+        }
+        let columns: Vec<ArrayRef> = vec![
+            Arc::new(StringArray::from_iter_values(
+                rows.iter().map(|r| r.0.as_str()),
+            )),
+            f64_array(rows.iter().map(|r| r.1.tau).collect()),
+            Arc::new(UInt64Array::from_iter_values(
+                rows.iter().map(|r| r.1.m as u64),
+            )),
+            Arc::new(UInt64Array::from_iter_values(
+                rows.iter().map(|r| r.1.n_terms as u64),
+            )),
+            f64_array(rows.iter().map(|r| r.1.adev).collect()),
+            f64_array(rows.iter().map(|r| r.2).collect()),
+            f64_array(rows.iter().map(|r| r.3).collect()),
+        ];
+        Ok(vec![Table::from_columns(
+            allan_schema(unit.as_deref()),
+            &columns,
+            ctx.batch_rows,
+        )?])
+    }
+}

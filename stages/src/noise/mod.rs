@@ -1,0 +1,4 @@
+//! Noise analysis: Allan deviation and the 5-term model fit.
+
+pub mod allan;
+pub mod allan_fit;

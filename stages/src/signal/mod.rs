@@ -1,0 +1,4 @@
+//! Per-sample and block signal processing.
+
+pub mod average;
+pub mod scale;

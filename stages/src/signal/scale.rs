@@ -1,0 +1,385 @@
+//! `scale`: pulse counts to angular rate or angle, and unit conversion of rates and angles.
+
+use std::sync::Arc;
+
+use arrow::array::{Array, ArrayRef, Float64Array, RecordBatch};
+use arrow::compute::cast;
+use arrow::datatypes::{DataType, Field, SchemaRef};
+use rayon::prelude::*;
+use sagnac_engine::schema::{sample_rate, with_fields, with_unit};
+use sagnac_engine::{
+    CreateCtx, ExecCtx, Needs, ParamDoc, ParamError, PlanError, PortDoc, Stage, StageDoc,
+    StageError, StagePlan, Table, TypedFactory,
+};
+use serde::Deserialize;
+
+use crate::columns::{PerColumn, numeric_columns, unit_in};
+use crate::units::{Kind, Unit, factor};
+
+/// Schema metadata key with the pulse weight(s) in arcsec (recording format).
+pub const PULSE_WEIGHT_KEY: &str = "pulse_weight_arcsec";
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScaleParams {
+    pub columns: Vec<String>,
+    pub to: String,
+    #[serde(default)]
+    pub pulse_weight_arcsec: Option<PerColumn>,
+    #[serde(default)]
+    pub accumulate: bool,
+}
+
+pub fn factory() -> TypedFactory<ScaleParams> {
+    let doc = StageDoc {
+        kind: "scale".into(),
+        summary: "Pulse counts to angular rate or angle, or a rate/angle to another unit.".into(),
+        params: vec![
+            ParamDoc::required("columns", "[string]", "columns to convert; the others pass through unchanged"),
+            ParamDoc::required(
+                "to",
+                "string",
+                "target unit: a rate (deg/h, deg/s, rad/s, arcsec/s) or an angle (arcsec, deg, rad)",
+            ),
+            ParamDoc::optional(
+                "pulse_weight_arcsec",
+                "float | [float]",
+                "file metadata `pulse_weight_arcsec`",
+                "angle of one pulse, one value or one per column; needed for `pulse` columns",
+            )
+            .unit("arcsec"),
+            ParamDoc::optional(
+                "accumulate",
+                "bool",
+                "false",
+                "with an angle unit: output the accumulated angle (the gyro's phase) instead of per-sample increments",
+            ),
+        ],
+        inputs: vec![PortDoc::new("in", "a table with the columns")],
+        optional_inputs: 0,
+        outputs: vec![PortDoc::new("main", "the table with the converted columns as Float64 in the target unit")],
+        example: "[stages.rate]\ntype = \"scale\"\ninputs = [\"raw\"]\nparams = { columns = [\"gyro_x\", \"gyro_y\", \"gyro_z\"], to = \"deg/h\" }\n".into(),
+    };
+    TypedFactory::new(doc, |p: ScaleParams, _ctx: &CreateCtx| {
+        let to = Unit::parse(&p.to)
+            .filter(|u| matches!(u.kind, Kind::Rate | Kind::Angle))
+            .ok_or_else(|| {
+                vec![ParamError::new(
+                    "to",
+                    format!(
+                        "`{}` is not a rate or angle unit (rates: {}; angles: {})",
+                        p.to,
+                        Unit::names_of(Kind::Rate).join(", "),
+                        Unit::names_of(Kind::Angle).join(", ")
+                    ),
+                )]
+            })?;
+        if p.accumulate && to.kind != Kind::Angle {
+            return Err(vec![ParamError::new(
+                "accumulate",
+                "`accumulate = true` needs an angle unit in `to`",
+            )]);
+        }
+        if let Some(PerColumn::Each(v)) = &p.pulse_weight_arcsec
+            && v.len() != p.columns.len()
+        {
+            return Err(vec![ParamError::new(
+                "pulse_weight_arcsec",
+                format!("{} pulse weights for {} columns", v.len(), p.columns.len()),
+            )]);
+        }
+        Ok(Box::new(Scale { params: p, to }) as Box<dyn Stage>)
+    })
+}
+
+#[derive(Debug)]
+pub struct Scale {
+    params: ScaleParams,
+    to: Unit,
+}
+
+impl Scale {
+    /// Per column: the factor from stored values to the target unit.
+    fn factors(&self, schema: &SchemaRef) -> Result<Vec<f64>, PlanError> {
+        let fields = numeric_columns(schema, &self.params.columns, "columns")?;
+        let n = fields.len();
+        let mut errors = Vec::new();
+        let mut out = Vec::with_capacity(n);
+        for (i, f) in fields.iter().enumerate() {
+            let param = format!("columns[{i}]");
+            let unit = match unit_in(f, &[Kind::Pulse, Kind::Rate, Kind::Angle], &param) {
+                Ok(u) => u,
+                Err(e) => {
+                    errors.push(e);
+                    continue;
+                }
+            };
+            let k = match unit.kind {
+                Kind::Pulse => {
+                    let weights = self.params.pulse_weight_arcsec.clone().or_else(|| {
+                        schema
+                            .metadata()
+                            .get(PULSE_WEIGHT_KEY)
+                            .and_then(|t| PerColumn::parse_text(t))
+                    });
+                    let assumed = schema
+                        .metadata()
+                        .contains_key(crate::io::read::ASSUMED_SCHEMA_KEY);
+                    let weights = match (weights, assumed) {
+                        (Some(w), _) => Some(w),
+                        // Validating without the file: its pulse weight is unknown, not missing.
+                        (None, true) => Some(PerColumn::One(1.0)),
+                        (None, false) => None,
+                    };
+                    let Some(weights) = weights else {
+                        errors.push(
+                            PlanError::invalid(format!(
+                                "column `{}` is in pulses but no pulse weight is known: set `pulse_weight_arcsec` or give the file metadata `{PULSE_WEIGHT_KEY}`",
+                                f.name()
+                            ))
+                            .at_param(Some(&param)),
+                        );
+                        continue;
+                    };
+                    let w = match weights.resolve(n) {
+                        Ok(w) => w[i],
+                        Err(m) => {
+                            errors.push(
+                                PlanError::invalid(format!("pulse weights: {m}"))
+                                    .at_param(Some("pulse_weight_arcsec")),
+                            );
+                            continue;
+                        }
+                    };
+                    if !(w.is_finite() && w > 0.0) {
+                        errors.push(
+                            PlanError::invalid(format!("pulse weight {w} arcsec must be positive"))
+                                .at_param(Some("pulse_weight_arcsec")),
+                        );
+                        continue;
+                    }
+                    let to_angle = factor(
+                        "arcsec",
+                        if self.to.kind == Kind::Angle {
+                            self.to.name
+                        } else {
+                            "arcsec"
+                        },
+                    )
+                    .expect("angle units");
+                    if self.to.kind == Kind::Angle {
+                        w * to_angle
+                    } else {
+                        let Some(fs) = sample_rate(schema) else {
+                            errors.push(
+                                PlanError::invalid(
+                                    "pulses to a rate need the sample rate (schema metadata `sample_rate_hz`)",
+                                )
+                                .at_param(Some(&param)),
+                            );
+                            continue;
+                        };
+                        w * fs * factor("arcsec/s", self.to.name).expect("rate units")
+                    }
+                }
+                _ if unit.kind == self.to.kind => {
+                    factor(unit.name, self.to.name).expect("same kind")
+                }
+                _ => {
+                    errors.push(
+                        PlanError::WrongUnit {
+                            column: f.name().clone(),
+                            found: unit.name.into(),
+                            expected: format!(
+                                "{} or pulse (to convert to `{}`)",
+                                self.to.kind, self.to.name
+                            ),
+                        }
+                        .at_param(Some(&param)),
+                    );
+                    continue;
+                }
+            };
+            out.push(k);
+        }
+        PlanError::collect(errors)?;
+        Ok(out)
+    }
+}
+
+impl Stage for Scale {
+    fn plan(&self, inputs: &[SchemaRef]) -> Result<StagePlan, PlanError> {
+        let schema = &inputs[0];
+        self.factors(schema)?;
+        let fields: Vec<Field> = schema
+            .fields()
+            .iter()
+            .map(|f| {
+                if self.params.columns.contains(f.name()) {
+                    with_unit(
+                        &f.as_ref().clone().with_data_type(DataType::Float64),
+                        self.to.name,
+                    )
+                } else {
+                    f.as_ref().clone()
+                }
+            })
+            .collect();
+        let mut plan =
+            StagePlan::new(vec![with_fields(schema, fields)]).needs(vec![Needs::Columns {
+                columns: self.params.columns.clone(),
+                passthrough: true,
+            }]);
+        if self.params.accumulate {
+            plan = plan.whole_series();
+        }
+        Ok(plan)
+    }
+
+    fn run(&self, inputs: &[Table], _ctx: &ExecCtx) -> Result<Vec<Table>, StageError> {
+        let input = &inputs[0];
+        let schema = input.schema();
+        let factors = self
+            .factors(schema)
+            .map_err(|e| StageError::Internal(e.to_string()))?;
+        let out_schema = self
+            .plan(
+                inputs
+                    .iter()
+                    .map(|t| t.schema().clone())
+                    .collect::<Vec<_>>()
+                    .as_slice(),
+            )
+            .map_err(|e| StageError::Internal(e.to_string()))?
+            .outputs
+            .remove(0);
+        let idx: Vec<usize> = self
+            .params
+            .columns
+            .iter()
+            .map(|c| schema.index_of(c))
+            .collect::<Result<_, _>>()?;
+
+        // Offsets of accumulated angles at the start of each batch, per column, computed
+        // exactly (integer pulses summed as i128) so the phase of a 5 h record keeps every pulse.
+        let starts: Vec<Vec<f64>> = if self.params.accumulate {
+            idx.iter()
+                .map(|&c| batch_start_sums(input.batches(), c))
+                .collect::<Result<_, _>>()?
+        } else {
+            Vec::new()
+        };
+
+        let batches: Vec<RecordBatch> = input
+            .batches()
+            .par_iter()
+            .enumerate()
+            .map(|(b, batch)| {
+                let mut cols = batch.columns().to_vec();
+                for (j, &c) in idx.iter().enumerate() {
+                    let start = if self.params.accumulate {
+                        Some(starts[j][b])
+                    } else {
+                        None
+                    };
+                    cols[c] = convert(batch.column(c), factors[j], start)?;
+                }
+                Ok(RecordBatch::try_new(out_schema.clone(), cols)?)
+            })
+            .collect::<Result<_, StageError>>()?;
+        Ok(vec![Table::new(out_schema, batches)?])
+    }
+}
+
+/// Sum of a column over all batches before each batch (exact for integer columns).
+fn batch_start_sums(batches: &[RecordBatch], c: usize) -> Result<Vec<f64>, StageError> {
+    let mut out = Vec::with_capacity(batches.len());
+    let mut int_acc: i128 = 0;
+    let mut float_acc = Neumaier::default();
+    for b in batches {
+        let col = b.column(c);
+        if let Some(a) = col.as_any().downcast_ref::<arrow::array::Int64Array>() {
+            out.push(int_acc as f64);
+            int_acc += a.values().iter().map(|&v| i128::from(v)).sum::<i128>();
+        } else {
+            out.push(float_acc.value());
+            let f = cast(col, &DataType::Float64)?;
+            let f = f
+                .as_any()
+                .downcast_ref::<Float64Array>()
+                .expect("cast to f64");
+            for &v in f.values() {
+                float_acc.add(v);
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Compensated (Neumaier) running sum.
+#[derive(Debug, Default, Clone, Copy)]
+struct Neumaier {
+    sum: f64,
+    comp: f64,
+}
+
+impl Neumaier {
+    fn add(&mut self, x: f64) {
+        let t = self.sum + x;
+        if self.sum.abs() >= x.abs() {
+            self.comp += (self.sum - t) + x;
+        } else {
+            self.comp += (x - t) + self.sum;
+        }
+        self.sum = t;
+    }
+
+    fn value(self) -> f64 {
+        self.sum + self.comp
+    }
+}
+
+fn convert(col: &ArrayRef, k: f64, accumulate_from: Option<f64>) -> Result<ArrayRef, StageError> {
+    if col.null_count() > 0 {
+        return Err(StageError::data("null values cannot be scaled"));
+    }
+    let values: Vec<f64> = if let Some(a) = col.as_any().downcast_ref::<arrow::array::Int64Array>()
+    {
+        match accumulate_from {
+            None => a.values().iter().map(|&v| v as f64 * k).collect(),
+            Some(start) => {
+                let mut acc = start as i128;
+                a.values()
+                    .iter()
+                    .map(|&v| {
+                        acc += i128::from(v);
+                        acc as f64 * k
+                    })
+                    .collect()
+            }
+        }
+    } else {
+        let f = cast(col, &DataType::Float64)?;
+        let f = f
+            .as_any()
+            .downcast_ref::<Float64Array>()
+            .expect("cast to f64");
+        match accumulate_from {
+            None => f.values().iter().map(|&v| v * k).collect(),
+            Some(start) => {
+                let mut acc = Neumaier {
+                    sum: start,
+                    comp: 0.0,
+                };
+                f.values()
+                    .iter()
+                    .map(|&v| {
+                        acc.add(v);
+                        acc.value() * k
+                    })
+                    .collect()
+            }
+        }
+    };
+    Ok(Arc::new(Float64Array::from(values)))
+}
