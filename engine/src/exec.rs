@@ -267,3 +267,184 @@ impl From<(String, StageError)> for RunError {
         RunError::Stage { stage, source }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+    use serde::Deserialize;
+
+    use super::*;
+    use crate::config::{UnsetVars, parse_pipeline};
+    use crate::diagnostic::SourceFile;
+    use crate::plan::plan_pipeline;
+    use crate::registry::{ParamDoc, PortDoc, Registry, StageDoc, TypedFactory};
+    use crate::stage::{CreateCtx, Needs, Stage, StagePlan};
+    use crate::table::f64_array;
+
+    /// Source of `n` rows of `x = 0, 1, 2, ...`.
+    #[derive(Debug)]
+    struct Count {
+        n: usize,
+    }
+    /// Adds 1 to `x`; `lie = true` returns a column the plan did not promise.
+    #[derive(Debug)]
+    struct AddOne {
+        lie: bool,
+        running: Arc<AtomicUsize>,
+        peak: Arc<AtomicUsize>,
+    }
+
+    #[derive(Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct CountParams {
+        n: usize,
+    }
+    #[derive(Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct AddParams {
+        #[serde(default)]
+        lie: bool,
+    }
+
+    fn schema(name: &str) -> SchemaRef {
+        Arc::new(Schema::new(vec![Field::new(
+            name,
+            DataType::Float64,
+            false,
+        )]))
+    }
+
+    impl Stage for Count {
+        fn plan(&self, _: &[SchemaRef]) -> Result<StagePlan, crate::PlanError> {
+            Ok(StagePlan::new(vec![schema("x")]))
+        }
+        fn run(&self, _: &[Table], ctx: &ExecCtx) -> Result<Vec<Table>, crate::StageError> {
+            let col = f64_array((0..self.n).map(|i| i as f64).collect());
+            Ok(vec![Table::from_columns(
+                schema("x"),
+                &[col],
+                ctx.batch_rows,
+            )?])
+        }
+    }
+
+    impl Stage for AddOne {
+        fn plan(&self, _: &[SchemaRef]) -> Result<StagePlan, crate::PlanError> {
+            Ok(
+                StagePlan::new(vec![schema("x")]).needs(vec![Needs::Columns {
+                    columns: vec!["x".into()],
+                    passthrough: false,
+                }]),
+            )
+        }
+        fn run(&self, inputs: &[Table], ctx: &ExecCtx) -> Result<Vec<Table>, crate::StageError> {
+            let now = self.running.fetch_add(1, Ordering::SeqCst) + 1;
+            self.peak.fetch_max(now, Ordering::SeqCst);
+            std::thread::sleep(std::time::Duration::from_millis(50));
+            self.running.fetch_sub(1, Ordering::SeqCst);
+            let x = inputs[0].f64_values("x")?;
+            let name = if self.lie { "y" } else { "x" };
+            let col = f64_array(x.iter().map(|v| v + 1.0).collect());
+            Ok(vec![Table::from_columns(
+                schema(name),
+                &[col],
+                ctx.batch_rows,
+            )?])
+        }
+    }
+
+    fn doc(kind: &str, params: Vec<ParamDoc>, inputs: usize) -> StageDoc {
+        StageDoc {
+            kind: kind.into(),
+            summary: String::new(),
+            params,
+            inputs: (0..inputs)
+                .map(|i| PortDoc::new(&format!("in{i}"), ""))
+                .collect(),
+            optional_inputs: 0,
+            outputs: vec![PortDoc::new("main", "")],
+            example: String::new(),
+        }
+    }
+
+    fn registry(peak: &Arc<AtomicUsize>) -> Registry {
+        let mut r = Registry::new();
+        r.register(TypedFactory::new(
+            doc("count", vec![ParamDoc::required("n", "integer", "")], 0),
+            |p: CountParams, _: &CreateCtx| Ok(Box::new(Count { n: p.n }) as Box<dyn Stage>),
+        ))
+        .unwrap();
+        let running = Arc::new(AtomicUsize::new(0));
+        let peak = peak.clone();
+        r.register(TypedFactory::new(
+            doc(
+                "add_one",
+                vec![ParamDoc::optional("lie", "bool", "false", "")],
+                1,
+            ),
+            move |p: AddParams, _: &CreateCtx| {
+                Ok(Box::new(AddOne {
+                    lie: p.lie,
+                    running: running.clone(),
+                    peak: peak.clone(),
+                }) as Box<dyn Stage>)
+            },
+        ))
+        .unwrap();
+        r
+    }
+
+    fn run(text: &str, threads: usize) -> (Result<RunOutput, RunError>, usize) {
+        let peak = Arc::new(AtomicUsize::new(0));
+        let reg = registry(&peak);
+        let config =
+            parse_pipeline(&SourceFile::new("t.toml", text), &[], UnsetVars::Error).unwrap();
+        let planned = plan_pipeline(config, &reg, &CreateCtx::default()).unwrap();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        let out = pool.install(|| execute(&planned, &[], 4, &NoProgress));
+        (out, peak.load(Ordering::SeqCst))
+    }
+
+    const BRANCHES: &str = "version = 1\n[stages.src]\ntype = \"count\"\nparams = { n = 10 }\n\
+        [stages.a]\ntype = \"add_one\"\ninputs = [\"src\"]\n\
+        [stages.b]\ntype = \"add_one\"\ninputs = [\"src\"]\n\
+        [stages.c]\ntype = \"add_one\"\ninputs = [\"a\"]\n";
+
+    #[test]
+    fn unconsumed_outputs_are_results_in_pipeline_order() {
+        let (out, _) = run(BRANCHES, 2);
+        let out = out.unwrap();
+        let names: Vec<&str> = out.results.iter().map(|(n, _)| n.as_str()).collect();
+        assert_eq!(names, ["b", "c"]);
+        assert_eq!(out.results[1].1.f64_values("x").unwrap()[9], 11.0);
+        assert_eq!(
+            out.results[0].1.batches().len(),
+            3,
+            "tables are chunked by batch_rows"
+        );
+    }
+
+    #[test]
+    fn independent_branches_run_concurrently() {
+        let (_, peak) = run(BRANCHES, 2);
+        assert_eq!(peak, 2, "a and b should overlap on two threads");
+        let (_, peak) = run(BRANCHES, 1);
+        assert_eq!(peak, 1);
+    }
+
+    #[test]
+    fn an_output_that_breaks_the_plan_is_an_internal_error() {
+        let text = "version = 1\n[stages.src]\ntype = \"count\"\nparams = { n = 3 }\n\
+            [stages.a]\ntype = \"add_one\"\ninputs = [\"src\"]\nparams = { lie = true }\n";
+        let (out, _) = run(text, 1);
+        let err = out.unwrap_err().to_string();
+        assert!(err.contains("internal error in stage `a`"), "{err}");
+        assert!(err.contains("planned [x: Float64]"), "{err}");
+    }
+}

@@ -4,6 +4,10 @@
 //! standard errors of the mean (plus 1 % for model approximations), and every run must lie
 //! within its own reported 3 sigma. The 5-hour, 16-seed study is `#[ignore]` (CI runs it in
 //! release mode); a 2-hour single run checks the same chain on every `cargo test`.
+//!
+//! For studies, `SAGNAC_SIM_EXTRA` is appended to the simulator parameters (e.g.
+//! `, rrw_deg_h_rth = [0.0, 0.0, 0.0]`) and `SAGNAC_FIT_EXTRA` replaces the fit's `terms = [...]`
+//! (e.g. `tau_min = 32.0`); unset, the test runs the shipped recipe.
 
 use sagnac_engine::config::{UnsetVars, parse_pipeline};
 use sagnac_engine::diagnostic::SourceFile;
@@ -17,11 +21,16 @@ fn recipe(seed: u64, duration_s: f64) -> String {
     let shipped =
         std::fs::read_to_string(super::common::repo().join("pipelines/arw_dithered.toml")).unwrap();
     let source = format!(
-        "[stages.raw]\ntype = \"simulate\"\nparams = {{ seed = {seed}, duration_s = {duration_s}, mode = \"dithered\", accelerometers = false }}\n"
+        "[stages.raw]\ntype = \"simulate\"\nparams = {{ seed = {seed}, duration_s = {duration_s}, mode = \"dithered\", accelerometers = false{} }}\n",
+        std::env::var("SAGNAC_SIM_EXTRA").unwrap_or_default()
     );
     let start = shipped.find("[stages.raw]").unwrap();
     let end = start + shipped[start..].find("\n\n").unwrap() + 1;
-    format!("{}{source}{}", &shipped[..start], &shipped[end..])
+    let text = format!("{}{source}{}", &shipped[..start], &shipped[end..]);
+    match std::env::var("SAGNAC_FIT_EXTRA") {
+        Ok(x) => text.replace("terms = [\"Q\", \"N\", \"B\", \"K\", \"R\"]", &x),
+        Err(_) => text,
+    }
 }
 
 struct Fit {

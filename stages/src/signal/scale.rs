@@ -383,3 +383,103 @@ fn convert(col: &ArrayRef, k: f64, accumulate_from: Option<f64>) -> Result<Array
     };
     Ok(Arc::new(Float64Array::from(values)))
 }
+
+#[cfg(test)]
+mod tests {
+    use std::collections::HashMap;
+
+    use arrow::array::Int64Array;
+    use arrow::datatypes::Schema;
+    use sagnac_engine::StageFactory;
+    use sagnac_engine::schema::{SAMPLE_RATE_KEY, field, unit_of};
+    use sagnac_engine::stage::CtxSinks;
+
+    use super::*;
+
+    fn input(pulses: &[i64], weight: &str) -> Table {
+        let schema = Arc::new(Schema::new_with_metadata(
+            vec![
+                field("time", DataType::Float64, Some("s")),
+                field("g", DataType::Int64, Some("pulse")),
+            ],
+            HashMap::from([
+                (SAMPLE_RATE_KEY.to_owned(), "200".to_owned()),
+                (PULSE_WEIGHT_KEY.to_owned(), weight.to_owned()),
+            ]),
+        ));
+        let t: Vec<f64> = (1..=pulses.len()).map(|i| i as f64 / 200.0).collect();
+        let cols: Vec<ArrayRef> = vec![
+            sagnac_engine::table::f64_array(t),
+            Arc::new(Int64Array::from(pulses.to_vec())),
+        ];
+        Table::from_columns(schema, &cols, 3).unwrap()
+    }
+
+    fn scale(params: &str, t: &Table) -> Result<Table, String> {
+        let p = sagnac_engine::StageParams::from_table(params.parse().unwrap());
+        let stage = factory()
+            .create(&p, &CreateCtx::default())
+            .map_err(|e| e[0].message.clone())?;
+        stage
+            .plan(&[t.schema().clone()])
+            .map_err(|e| e.to_string())?;
+        let sinks = CtxSinks::default();
+        let ctx = ExecCtx::new("s", 1024, vec![None], &[], &sinks);
+        Ok(stage
+            .run(std::slice::from_ref(t), &ctx)
+            .map_err(|e| e.to_string())?
+            .remove(0))
+    }
+
+    #[test]
+    fn pulses_become_rates_value_by_value() {
+        let pulses = [3, -1, 0, 7, 2, 5, 1];
+        let t = input(&pulses, "1.5");
+        let out = scale("columns = [\"g\"]\nto = \"deg/h\"", &t).unwrap();
+        let got = out.f64_values("g").unwrap();
+        // Slow oracle: n pulses * 1.5 arcsec over 5 ms, in deg/h (1 arcsec/s = 1 deg/h).
+        for (g, &n) in got.iter().zip(&pulses) {
+            let expect = n as f64 * 1.5 / 0.005;
+            assert!(
+                (g - expect).abs() <= 1e-12 * expect.abs().max(1.0),
+                "{g} vs {expect}"
+            );
+        }
+        assert_eq!(
+            unit_of(out.schema().field_with_name("g").unwrap()),
+            Some("deg/h")
+        );
+        // The time column passes through without a copy.
+        let a = t.batches()[0].column(0).to_data();
+        let b = out.batches()[0].column(0).to_data();
+        assert_eq!(a.buffers()[0].as_ptr(), b.buffers()[0].as_ptr());
+    }
+
+    #[test]
+    fn accumulated_angle_is_exact_across_batches() {
+        let pulses: Vec<i64> = (0..10).map(|i| i * 3 - 7).collect();
+        let t = input(&pulses, "2");
+        let out = scale("columns = [\"g\"]\nto = \"arcsec\"\naccumulate = true", &t).unwrap();
+        let got = out.f64_values("g").unwrap();
+        let mut acc = 0i64;
+        for (g, n) in got.iter().zip(&pulses) {
+            acc += n;
+            assert_eq!(*g, acc as f64 * 2.0);
+        }
+    }
+
+    #[test]
+    fn nonsense_conversions_are_refused() {
+        let t = input(&[1, 2], "1");
+        let e = scale("columns = [\"time\"]\nto = \"deg/h\"", &t).unwrap_err();
+        assert!(e.contains("unit `s`"), "{e}");
+        let e = scale("columns = [\"g\"]\nto = \"degC\"", &t).unwrap_err();
+        assert!(e.contains("not a rate or angle unit"), "{e}");
+        let e = scale(
+            "columns = [\"g\"]\nto = \"deg/h\"\npulse_weight_arcsec = [1.0, 2.0]",
+            &t,
+        )
+        .unwrap_err();
+        assert!(e.contains("2 pulse weights for 1 columns"), "{e}");
+    }
+}
