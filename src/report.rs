@@ -38,17 +38,18 @@ fn cell(col: &dyn Array, row: usize) -> String {
         .map_or_else(|_| "?".into(), |f| f.value(row).to_string())
 }
 
+/// `name [unit]`, or the bare name for a column without a unit.
+fn column_label(field: &arrow::datatypes::Field) -> String {
+    match unit_of(field) {
+        Some(u) => format!("{} [{u}]", field.name()),
+        None => field.name().clone(),
+    }
+}
+
 /// Prints a table with a header of `name [unit]`.
 pub fn print_table(name: &str, table: &Table) {
     let schema = table.schema();
-    let headers: Vec<String> = schema
-        .fields()
-        .iter()
-        .map(|f| match unit_of(f) {
-            Some(u) => format!("{} [{u}]", f.name()),
-            None => f.name().clone(),
-        })
-        .collect();
+    let headers: Vec<String> = schema.fields().iter().map(|f| column_label(f)).collect();
     let mut rows: Vec<Vec<String>> = Vec::new();
     for b in table.batches() {
         for r in 0..b.num_rows() {
@@ -125,14 +126,7 @@ pub fn print_plan(planned: &PlannedPipeline) {
         let st = &planned.stages[i];
         println!("  {} ({})", st.id, st.kind);
         for (port, schema) in st.plan.outputs.iter().enumerate() {
-            let cols: Vec<String> = schema
-                .fields()
-                .iter()
-                .map(|f| match unit_of(f) {
-                    Some(u) => format!("{} [{u}]", f.name()),
-                    None => f.name().clone(),
-                })
-                .collect();
+            let cols: Vec<String> = schema.fields().iter().map(|f| column_label(f)).collect();
             let rate =
                 sample_rate(schema).map_or_else(String::new, |r| format!(" @ {} Hz", fmt_g(r)));
             println!("    .{}{rate}: {}", st.port_names[port], cols.join(", "));

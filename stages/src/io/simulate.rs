@@ -237,14 +237,21 @@ pub fn factory() -> TypedFactory<SimParams> {
     };
     TypedFactory::new(doc, |p: SimParams, _ctx: &CreateCtx| {
         // Run the parameter checks now, on a one-sample record, so a bad value is a plan error.
-        let mut probe = p.clone();
-        probe.duration_s = 1.0 / p.sample_rate_hz.max(1e-9);
-        probe.dropped_rows.clear();
-        if let Err(e) = simulate(&probe) {
+        if let Err(e) = simulate(&one_sample(&p)) {
             return Err(vec![ParamError::new("", e.to_string())]);
         }
         Ok(Box::new(Simulate { params: p }) as Box<dyn Stage>)
     })
+}
+
+/// The same parameters for a one-sample record: checks every value and gives the metadata
+/// without simulating hours of data.
+fn one_sample(p: &SimParams) -> SimParams {
+    let mut probe = p.clone();
+    probe.duration_s = 1.0 / p.sample_rate_hz.max(1e-9);
+    probe.dropped_rows.clear();
+    probe.drop_rate_per_hour = 0.0;
+    probe
 }
 
 #[derive(Debug)]
@@ -254,11 +261,8 @@ pub struct Simulate {
 
 impl Stage for Simulate {
     fn plan(&self, _inputs: &[arrow::datatypes::SchemaRef]) -> Result<StagePlan, PlanError> {
-        let mut probe = self.params.clone();
-        probe.duration_s = 1.0 / probe.sample_rate_hz;
-        probe.dropped_rows.clear();
-        probe.drop_rate_per_hour = 0.0;
-        let rec = simulate(&probe).map_err(|e| PlanError::invalid(e.to_string()))?;
+        let rec =
+            simulate(&one_sample(&self.params)).map_err(|e| PlanError::invalid(e.to_string()))?;
         Ok(StagePlan::new(vec![
             recording_schema(&rec.metadata, self.params.accelerometers),
             truth_schema(),
