@@ -286,3 +286,112 @@ impl Stage for Allan {
         )?])
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use std::collections::HashMap;
+    use std::path::PathBuf;
+
+    use arrow::array::AsArray;
+    use arrow::datatypes::{Float64Type, UInt64Type};
+    use sagnac_engine::StageFactory;
+    use sagnac_engine::schema::SAMPLE_RATE_KEY;
+    use sagnac_engine::stage::CtxSinks;
+
+    use super::*;
+
+    fn conformance() -> Option<PathBuf> {
+        let dir = PathBuf::from(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../shared/conformance/allantools"
+        ));
+        if dir.is_dir() {
+            Some(dir)
+        } else {
+            eprintln!(
+                "SKIP: {} is absent; the Stable32 conformance check of the `allan` stage did not run",
+                dir.display()
+            );
+            None
+        }
+    }
+
+    /// Stable32's overlapping Allan deviations of PHASE.DAT (the NBS14 1000-point set as phase
+    /// data), with their 68.3 % bounds, reproduced by the stage itself.
+    #[test]
+    fn stage_reproduces_stable32_on_phase_dat() {
+        let Some(dir) = conformance() else { return };
+        let phase: Vec<f64> = std::fs::read_to_string(dir.join("phasedat/PHASE.DAT"))
+            .unwrap()
+            .lines()
+            .map(str::trim)
+            .filter(|l| !l.is_empty() && !l.starts_with('#'))
+            .map(|l| l.parse().unwrap())
+            .collect();
+        let schema = Arc::new(Schema::new_with_metadata(
+            vec![Field::new("x", DataType::Float64, false)],
+            HashMap::from([(SAMPLE_RATE_KEY.to_owned(), "1".to_owned())]),
+        ));
+        let table = Table::from_columns(schema.clone(), &[f64_array(phase)], 300).unwrap();
+        let params = sagnac_engine::StageParams::from_table(
+            "columns = [\"x\"]\ndata = \"angle\"\ntaus = \"octave\""
+                .parse()
+                .unwrap(),
+        );
+        let stage = factory().create(&params, &CreateCtx::default()).unwrap();
+        stage.plan(&[schema]).unwrap();
+        let sinks = CtxSinks::default();
+        let ctx = ExecCtx::new("adev", 1024, vec![None], &[], &sinks);
+        let out = stage
+            .run(&[table], &ctx)
+            .unwrap()
+            .remove(0)
+            .to_batch()
+            .unwrap();
+        let m = out
+            .column_by_name("m")
+            .unwrap()
+            .as_primitive::<UInt64Type>();
+        let n = out
+            .column_by_name("n")
+            .unwrap()
+            .as_primitive::<UInt64Type>();
+        let col = |c: &str| {
+            out.column_by_name(c)
+                .unwrap()
+                .as_primitive::<Float64Type>()
+                .clone()
+        };
+        let (adev, lo, hi) = (col("adev"), col("adev_lo"), col("adev_hi"));
+        let reference =
+            std::fs::read_to_string(dir.join("phasedat/phase_dat_oadev_octave.txt")).unwrap();
+        let mut checked = 0;
+        for line in reference
+            .lines()
+            .map(str::trim)
+            .filter(|l| !l.is_empty() && !l.starts_with('#'))
+        {
+            let f: Vec<f64> = line
+                .split_whitespace()
+                .map(|t| t.parse().unwrap())
+                .collect();
+            let row = (0..out.num_rows())
+                .find(|&r| m.value(r) as f64 == f[0])
+                .expect("AF in output");
+            assert_eq!(n.value(row) as f64, f[2], "terms at AF {}", f[0]);
+            for (got, want, tol) in [
+                (adev.value(row), f[5], 1e-4),
+                (lo.value(row), f[4], 1e-3),
+                (hi.value(row), f[6], 1e-3),
+            ] {
+                assert!(
+                    (got / want - 1.0).abs() < tol,
+                    "AF {}: {got} vs Stable32 {want}",
+                    f[0]
+                );
+            }
+            checked += 1;
+        }
+        assert_eq!(checked, 8);
+    }
+}
