@@ -144,10 +144,9 @@ impl ExecCtx<'_> {
     /// A temporary path to write `target` to; the engine renames it into place only if the
     /// whole run succeeds, so a failed run leaves no partial file.
     pub fn stage_file(&self, target: &Path) -> Result<PathBuf, StageError> {
-        let target_abs =
-            std::path::absolute(target).map_err(|e| StageError::io(target.display(), e))?;
+        let target_abs = resolved(target).map_err(|e| StageError::io(target.display(), e))?;
         for p in self.protected {
-            if std::path::absolute(p).is_ok_and(|a| a == target_abs) {
+            if resolved(p).is_ok_and(|a| a == target_abs) {
                 return Err(StageError::data(format!(
                     "refusing to overwrite the input file {}",
                     target.display()
@@ -167,6 +166,22 @@ impl ExecCtx<'_> {
     }
 }
 
+/// A path with `..`, `.` and symbolic links resolved as far as it exists (the file itself may not
+/// exist yet), so two spellings of one file compare equal.
+fn resolved(path: &Path) -> std::io::Result<PathBuf> {
+    let abs = std::path::absolute(path)?;
+    if let Ok(c) = abs.canonicalize() {
+        return Ok(c);
+    }
+    match (abs.parent(), abs.file_name()) {
+        (Some(parent), Some(name)) => Ok(parent
+            .canonicalize()
+            .unwrap_or_else(|_| parent.to_path_buf())
+            .join(name)),
+        _ => Ok(abs),
+    }
+}
+
 /// What a factory may know when it creates a stage.
 #[derive(Debug, Clone, Default)]
 pub struct CreateCtx {
@@ -175,4 +190,37 @@ pub struct CreateCtx {
     pub offline: bool,
     /// Directory of the pipeline file.
     pub pipeline_dir: PathBuf,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn input_files_are_protected_under_any_spelling() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::create_dir(dir.path().join("sub")).unwrap();
+        let input = dir.path().join("in.parquet");
+        std::fs::write(&input, b"data").unwrap();
+        let protected = vec![input.clone()];
+        let sinks = CtxSinks::default();
+        let ctx = ExecCtx::new("w", 16, vec![], &protected, &sinks);
+        for spelling in [
+            input.clone(),
+            dir.path().join("sub/../in.parquet"),
+            dir.path().join("./in.parquet"),
+        ] {
+            let e = ctx.stage_file(&spelling).unwrap_err();
+            assert!(
+                e.to_string()
+                    .contains("refusing to overwrite the input file"),
+                "{e}"
+            );
+        }
+        let tmp = ctx.stage_file(&dir.path().join("sub/out.parquet")).unwrap();
+        assert_eq!(
+            sinks.staged(),
+            vec![(tmp, dir.path().join("sub/out.parquet"))]
+        );
+    }
 }
