@@ -13,6 +13,17 @@ fn recipe() -> String {
         .to_string()
 }
 
+/// `sagnac run <recipe> -i <input> -o <out> [extra] --format json`: the printed summary.
+fn run_json(dir: &Path, input: &str, out: &str, extra: &[&str]) -> Value {
+    let recipe = recipe();
+    let mut args = vec!["run", recipe.as_str(), "-i", input, "-o", out];
+    args.extend_from_slice(extra);
+    args.extend_from_slice(&["--format", "json"]);
+    let o = sagnac(dir, &args);
+    assert_eq!(o.code, 0, "{}", o.stderr);
+    serde_json::from_str(&o.stdout).expect("stdout is one JSON document")
+}
+
 fn summary(dir: &Path) -> Value {
     serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap()
 }
@@ -55,21 +66,7 @@ fn dithered_recipe_writes_parquet_results_and_a_summary() {
 fn json_format_prints_exactly_the_summary() {
     let dir = tempfile::tempdir().unwrap();
     simulated_recording(dir.path(), "rec.parquet", &["duration_s=1800"]);
-    let o = sagnac(
-        dir.path(),
-        &[
-            "run",
-            &recipe(),
-            "-i",
-            "rec.parquet",
-            "-o",
-            "out",
-            "--format",
-            "json",
-        ],
-    );
-    assert_eq!(o.code, 0, "{}", o.stderr);
-    let printed: Value = serde_json::from_str(&o.stdout).expect("stdout is one JSON document");
+    let printed = run_json(dir.path(), "rec.parquet", "out", &[]);
     assert_eq!(printed, summary(&dir.path().join("out")));
     assert_eq!(printed["pipeline"], recipe());
 }
@@ -115,20 +112,7 @@ fn batch_runs_every_file_and_reports_the_bad_one() {
     );
 
     // The batch gives the same numbers as the files one by one.
-    let single = sagnac(
-        dir.path(),
-        &[
-            "run",
-            &recipe(),
-            "-i",
-            "b.parquet",
-            "-o",
-            "single",
-            "--format",
-            "json",
-        ],
-    );
-    let single: Value = serde_json::from_str(&single.stdout).unwrap();
+    let single = run_json(dir.path(), "b.parquet", "single", &[]);
     assert_eq!(single["results"], files[1]["results"]);
 }
 
@@ -136,38 +120,8 @@ fn batch_runs_every_file_and_reports_the_bad_one() {
 fn thread_count_does_not_change_results() {
     let dir = tempfile::tempdir().unwrap();
     simulated_recording(dir.path(), "rec.parquet", &["duration_s=1800"]);
-    let one = sagnac(
-        dir.path(),
-        &[
-            "run",
-            &recipe(),
-            "-i",
-            "rec.parquet",
-            "-o",
-            "o1",
-            "--threads",
-            "1",
-            "--format",
-            "json",
-        ],
-    );
-    let two = sagnac(
-        dir.path(),
-        &[
-            "run",
-            &recipe(),
-            "-i",
-            "rec.parquet",
-            "-o",
-            "o2",
-            "--threads",
-            "2",
-            "--format",
-            "json",
-        ],
-    );
-    let a: Value = serde_json::from_str(&one.stdout).unwrap();
-    let b: Value = serde_json::from_str(&two.stdout).unwrap();
+    let a = run_json(dir.path(), "rec.parquet", "o1", &["--threads", "1"]);
+    let b = run_json(dir.path(), "rec.parquet", "o2", &["--threads", "2"]);
     assert_eq!(a["results"], b["results"]);
 }
 
