@@ -359,7 +359,7 @@ impl Parser<'_> {
                 self.unknown_key(k, SETTINGS_KEYS, "setting");
                 continue;
             }
-            let Some(value) = self.substituted(val, &format!("settings.{name}")) else {
+            let Some(value) = self.substituted(val) else {
                 continue;
             };
             let n = value.as_integer().and_then(|i| usize::try_from(i).ok());
@@ -550,7 +550,7 @@ impl Parser<'_> {
                 self.unknown_key(k, &["paths"], "key in `[plugins]`");
                 continue;
             }
-            let Some(toml::Value::Array(items)) = self.substituted(val, "plugins.paths") else {
+            let Some(toml::Value::Array(items)) = self.substituted(val) else {
                 self.errors.push(
                     Diagnostic::new("`paths` must be an array of strings")
                         .at(self.source, val.span()),
@@ -571,13 +571,11 @@ impl Parser<'_> {
 
     /// A value without substitution (for `[vars]`).
     fn plain_value(&mut self, v: &Spanned<DeValue<'_>>) -> Option<toml::Value> {
-        convert(v, &mut |_s, _span| Ok(None))
-            .map_err(|d| self.errors.push(d))
-            .ok()
+        convert(v).map_err(|d| self.errors.push(d)).ok()
     }
 
     /// A value with `${name}` substituted, no span bookkeeping.
-    fn substituted(&mut self, v: &Spanned<DeValue<'_>>, _path: &str) -> Option<toml::Value> {
+    fn substituted(&mut self, v: &Spanned<DeValue<'_>>) -> Option<toml::Value> {
         let mut spans = HashMap::new();
         self.params_value(v, "", &mut spans)
     }
@@ -672,19 +670,10 @@ impl Parser<'_> {
     }
 }
 
-/// Replaces a string value (or keeps it, `Ok(None)`).
-type OnString<'a> = dyn FnMut(&str, Range<usize>) -> Result<Option<toml::Value>, Diagnostic> + 'a;
-
-/// Converts a spanned TOML value into a plain one. `on_string` may replace strings.
-fn convert(
-    v: &Spanned<DeValue<'_>>,
-    on_string: &mut OnString<'_>,
-) -> Result<toml::Value, Diagnostic> {
+/// Converts a spanned TOML value into a plain one (no substitution).
+fn convert(v: &Spanned<DeValue<'_>>) -> Result<toml::Value, Diagnostic> {
     Ok(match v.get_ref() {
-        DeValue::String(s) => match on_string(s, v.span())? {
-            Some(x) => x,
-            None => toml::Value::String(s.to_string()),
-        },
+        DeValue::String(s) => toml::Value::String(s.to_string()),
         DeValue::Integer(i) => {
             let digits = i.as_str().replace('_', "");
             let (neg, body) = match digits.strip_prefix('-') {
@@ -714,16 +703,13 @@ fn convert(
         }
         DeValue::Boolean(b) => toml::Value::Boolean(*b),
         DeValue::Datetime(d) => toml::Value::Datetime(*d),
-        DeValue::Array(items) => toml::Value::Array(
-            items
-                .iter()
-                .map(|x| convert(x, on_string))
-                .collect::<Result<_, _>>()?,
-        ),
+        DeValue::Array(items) => {
+            toml::Value::Array(items.iter().map(convert).collect::<Result<_, _>>()?)
+        }
         DeValue::Table(t) => {
             let mut out = toml::Table::new();
             for (k, x) in t {
-                out.insert(k.get_ref().to_string(), convert(x, on_string)?);
+                out.insert(k.get_ref().to_string(), convert(x)?);
             }
             toml::Value::Table(out)
         }

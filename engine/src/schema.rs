@@ -62,14 +62,9 @@ pub fn with_metadata(schema: &Schema, key: &str, value: &str) -> SchemaRef {
     ))
 }
 
-/// Formats a sample rate for schema metadata without losing digits.
+/// Formats a sample rate for schema metadata without losing digits (shortest round-trip form).
 pub fn format_rate(hz: f64) -> String {
-    let s = format!("{hz}");
-    if s.contains('.') || s.contains('e') {
-        s
-    } else {
-        s.clone()
-    }
+    format!("{hz}")
 }
 
 /// Numeric types a stage that computes in `f64` accepts.

@@ -135,7 +135,7 @@ impl Stage for Average {
         let out = sagnac_engine::schema::with_metadata(
             &out,
             SAMPLE_RATE_KEY,
-            &format!("{}", 1.0 / self.params.period_s),
+            &sagnac_engine::schema::format_rate(1.0 / self.params.period_s),
         );
         let mut needs = l.columns.clone();
         needs.push(self.params.time.clone());
