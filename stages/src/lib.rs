@@ -22,6 +22,9 @@ pub fn register_all(registry: &mut Registry) -> Result<(), DuplicateStage> {
     registry.register(io::simulate::factory())?;
     registry.register(signal::scale::factory())?;
     registry.register(signal::average::factory())?;
+    registry.register(signal::revolution::factory())?;
+    registry.register(signal::spectrum::factory())?;
+    registry.register(signal::harmonic_fit::factory())?;
     registry.register(noise::allan::factory())?;
     registry.register(noise::allan_fit::factory())?;
     Ok(())

@@ -3,5 +3,9 @@
 
 pub mod allan;
 pub mod allan_fit;
+pub mod angle;
 pub mod block_mean;
+pub mod harmonic_fit;
+pub mod revolution;
 pub mod simulate;
+pub mod spectrum;

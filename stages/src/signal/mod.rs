@@ -1,4 +1,11 @@
 //! Per-sample and block signal processing.
 
 pub mod average;
+pub mod harmonic_fit;
+pub mod revolution;
+pub mod revolution_rows;
 pub mod scale;
+pub mod spectrum;
+
+#[cfg(test)]
+mod rotation_tests;

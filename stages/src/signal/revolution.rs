@@ -1,0 +1,334 @@
+//! `revolution`: cuts a rotating record into whole revolutions of the turntable.
+
+use std::sync::Arc;
+
+use arrow::array::{ArrayRef, BooleanArray, Float64Array, RecordBatch, UInt32Array, UInt64Array};
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use sagnac_engine::schema::{field, require_column, sample_rate};
+use sagnac_engine::{
+    CreateCtx, ExecCtx, Needs, ParamDoc, ParamError, PlanError, PortDoc, Stage, StageDoc,
+    StageError, StagePlan, Table, TypedFactory,
+};
+use serde::Deserialize;
+
+use crate::columns::unit_in;
+use crate::kernels::angle::{unwrap, wrap_tau};
+use crate::kernels::revolution::{Revolution, RevolutionCut, cut_revolutions};
+use crate::units::{Kind, Unit};
+
+/// What happens to rows that are in no complete revolution.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Incomplete {
+    /// Left out of the output (rest, spin-up to the first boundary, the end, reversals).
+    #[default]
+    Drop,
+    /// Kept with a null `revolution`.
+    Keep,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RevolutionParams {
+    #[serde(default = "default_angle")]
+    pub angle: String,
+    #[serde(default = "default_time")]
+    pub time: String,
+    #[serde(default = "default_tolerance")]
+    pub tolerance_deg: f64,
+    #[serde(default)]
+    pub incomplete: Incomplete,
+}
+
+fn default_angle() -> String {
+    "table_angle".into()
+}
+
+fn default_time() -> String {
+    "time".into()
+}
+
+fn default_tolerance() -> f64 {
+    0.01
+}
+
+/// Output column names.
+pub const REVOLUTION: &str = "revolution";
+pub const THETA: &str = "theta";
+
+pub fn factory() -> TypedFactory<RevolutionParams> {
+    let doc = StageDoc {
+        kind: "revolution".into(),
+        summary: "Cuts the record into whole turntable revolutions: adds `revolution` (UInt32) and `theta` (the table angle in rad, [0, 2 pi)); a revolution runs from one crossing of the table's zero to the next in the same direction without turning back. Rows in no complete revolution (rest, the partial first and last turns, the turns around a reversal) are dropped or kept, and counted.".into(),
+        params: vec![
+            ParamDoc::optional("angle", "string", "\"table_angle\"", "table angle column (deg or rad; wrapped or unwrapped), normally the delay-compensated angle from `sync`"),
+            ParamDoc::optional("time", "string", "\"time\"", "time column"),
+            ParamDoc::optional("tolerance_deg", "float", "0.01", "backward step tolerated inside a revolution (encoder noise); a larger one is a turn back and makes the revolution incomplete").unit("deg"),
+            ParamDoc::optional("incomplete", "\"drop\" | \"keep\"", "\"drop\"", "rows in no complete revolution: left out, or kept with a null `revolution`"),
+        ],
+        inputs: vec![PortDoc::new("in", "a record with a time and a table-angle column")],
+        optional_inputs: 0,
+        outputs: vec![
+            PortDoc::new("main", "the input rows (all columns unchanged) plus `revolution` and `theta`"),
+            PortDoc::new("segments", "one row per complete revolution: `revolution, start_row, end_row (exclusive), start_time, duration, mean_rate (deg/s, signed), rows, missing_rows, reversed` (rows of the input; times interpolated at the zero crossings)"),
+        ],
+        example: "[stages.revolution]\ntype = \"revolution\"\ninputs = [\"sync\"]\nparams = { angle = \"table_angle\" }\n".into(),
+    };
+    TypedFactory::new(doc, |p: RevolutionParams, _ctx: &CreateCtx| {
+        if !(p.tolerance_deg.is_finite() && p.tolerance_deg >= 0.0) {
+            return Err(vec![ParamError::new(
+                "tolerance_deg",
+                "must be a non-negative number of degrees",
+            )]);
+        }
+        Ok(Box::new(RevolutionStage { params: p }) as Box<dyn Stage>)
+    })
+}
+
+#[derive(Debug)]
+pub struct RevolutionStage {
+    params: RevolutionParams,
+}
+
+fn segments_schema() -> SchemaRef {
+    Arc::new(Schema::new(vec![
+        Field::new(REVOLUTION, DataType::UInt32, false),
+        Field::new("start_row", DataType::UInt64, false),
+        Field::new("end_row", DataType::UInt64, false),
+        field("start_time", DataType::Float64, Some("s")),
+        field("duration", DataType::Float64, Some("s")),
+        field("mean_rate", DataType::Float64, Some("deg/s")),
+        Field::new("rows", DataType::UInt64, false),
+        Field::new("missing_rows", DataType::UInt64, false),
+        Field::new("reversed", DataType::Boolean, false),
+    ]))
+}
+
+impl RevolutionStage {
+    fn check(&self, schema: &Schema) -> Result<Unit, PlanError> {
+        let mut errors = Vec::new();
+        let mut unit = None;
+        match require_column(
+            schema,
+            &self.params.angle,
+            &[DataType::Float64],
+            Some("angle"),
+        ) {
+            Ok(f) => match unit_in(f, &[Kind::Angle], "angle") {
+                Ok(u) => unit = Some(u),
+                Err(e) => errors.push(e),
+            },
+            Err(e) => errors.push(e),
+        }
+        if let Err(e) = require_column(
+            schema,
+            &self.params.time,
+            &[DataType::Float64],
+            Some("time"),
+        ) {
+            errors.push(e);
+        }
+        for name in [REVOLUTION, THETA] {
+            if schema.field_with_name(name).is_ok() {
+                errors.push(PlanError::invalid(format!(
+                    "the input already has a `{name}` column; `revolution` would add a second one"
+                )));
+            }
+        }
+        PlanError::collect(errors)?;
+        Ok(unit.expect("checked"))
+    }
+
+    fn main_schema(&self, input: &Schema) -> SchemaRef {
+        let mut fields: Vec<Field> = input.fields().iter().map(|f| f.as_ref().clone()).collect();
+        fields.push(Field::new(
+            REVOLUTION,
+            DataType::UInt32,
+            self.params.incomplete == Incomplete::Keep,
+        ));
+        fields.push(field(THETA, DataType::Float64, Some("rad")));
+        Arc::new(Schema::new_with_metadata(fields, input.metadata().clone()))
+    }
+}
+
+impl Stage for RevolutionStage {
+    fn plan(&self, inputs: &[SchemaRef]) -> Result<StagePlan, PlanError> {
+        self.check(&inputs[0])?;
+        Ok(
+            StagePlan::new(vec![self.main_schema(&inputs[0]), segments_schema()])
+                .needs(vec![Needs::Columns {
+                    columns: vec![self.params.angle.clone(), self.params.time.clone()],
+                    passthrough: true,
+                }])
+                .whole_series(),
+        )
+    }
+
+    fn run(&self, inputs: &[Table], ctx: &ExecCtx) -> Result<Vec<Table>, StageError> {
+        let input = &inputs[0];
+        let unit = self
+            .check(input.schema())
+            .map_err(|e| StageError::Internal(e.to_string()))?;
+        let time = input.f64_values(&self.params.time)?;
+        let raw = input.f64_values(&self.params.angle)?;
+        let radians: Vec<f64> = raw.iter().map(|a| a * unit.si).collect();
+        if let Some(i) = radians.iter().position(|a| !a.is_finite()) {
+            return Err(StageError::data(format!(
+                "`{}` is not finite at row {i}",
+                self.params.angle
+            )));
+        }
+        let mut theta = Vec::new();
+        unwrap(&radians, std::f64::consts::TAU, &mut theta);
+        let cut = cut_revolutions(&theta, &time, self.params.tolerance_deg.to_radians());
+        if cut.revolutions.is_empty() {
+            return Err(StageError::data(format!(
+                "no complete revolution in {} rows: the table angle `{}` never turns a whole revolution between two crossings of zero",
+                time.len(),
+                self.params.angle
+            )));
+        }
+        report(&cut, ctx, &self.params);
+        let fs = sample_rate(input.schema());
+        let main = self.main_table(input, &cut, &theta, ctx.batch_rows)?;
+        let segments = segments_table(&cut, &time, fs, ctx.batch_rows)?;
+        Ok(vec![main, segments])
+    }
+}
+
+fn report(cut: &RevolutionCut, ctx: &ExecCtx, p: &RevolutionParams) {
+    if cut.incomplete_rows > 0 {
+        let what = match p.incomplete {
+            Incomplete::Drop => "dropped",
+            Incomplete::Keep => "kept with a null revolution",
+        };
+        ctx.warn(format!(
+            "{} rows in {} stretches are in no complete revolution (rest, partial first/last turn, reversals) and were {what}",
+            cut.incomplete_rows, cut.incomplete_runs
+        ));
+    }
+    if cut.reversals > 0 {
+        ctx.warn(format!(
+            "the rotation reverses {} times; the revolutions around each reversal are incomplete",
+            cut.reversals
+        ));
+    }
+}
+
+impl RevolutionStage {
+    /// The output rows as zero-copy slices of the input batches, plus the two new columns.
+    fn main_table(
+        &self,
+        input: &Table,
+        cut: &RevolutionCut,
+        theta: &[f64],
+        batch_rows: usize,
+    ) -> Result<Table, StageError> {
+        let schema = self.main_schema(input.schema());
+        let n = theta.len();
+        // Revolution of each row (None = incomplete).
+        let mut rev_of: Vec<Option<u32>> = vec![None; n];
+        for (i, r) in cut.revolutions.iter().enumerate() {
+            let idx =
+                u32::try_from(i).map_err(|_| StageError::data("more than 4e9 revolutions"))?;
+            for slot in &mut rev_of[r.start_row..r.end_row] {
+                *slot = Some(idx);
+            }
+        }
+        let ranges: Vec<(usize, usize)> = match self.params.incomplete {
+            Incomplete::Drop => cut
+                .revolutions
+                .iter()
+                .map(|r| (r.start_row, r.end_row))
+                .collect(),
+            Incomplete::Keep => vec![(0, n)],
+        };
+        let ranges = merge_adjacent(&ranges);
+        let mut batches = Vec::new();
+        let mut offset = 0;
+        for batch in input.batches() {
+            let (b0, b1) = (offset, offset + batch.num_rows());
+            offset = b1;
+            for &(s, e) in &ranges {
+                let (s, e) = (s.max(b0), e.min(b1));
+                if s >= e {
+                    continue;
+                }
+                for start in (s..e).step_by(batch_rows.max(1)) {
+                    let end = (start + batch_rows.max(1)).min(e);
+                    let slice = batch.slice(start - b0, end - start);
+                    let mut columns: Vec<ArrayRef> = slice.columns().to_vec();
+                    columns.push(Arc::new(UInt32Array::from(rev_of[start..end].to_vec())));
+                    columns.push(Arc::new(Float64Array::from_iter_values(
+                        theta[start..end].iter().map(|&a| wrap_tau(a)),
+                    )));
+                    batches.push(RecordBatch::try_new(schema.clone(), columns)?);
+                }
+            }
+        }
+        Ok(Table::new(schema, batches)?)
+    }
+}
+
+fn merge_adjacent(ranges: &[(usize, usize)]) -> Vec<(usize, usize)> {
+    let mut out: Vec<(usize, usize)> = Vec::new();
+    for &(s, e) in ranges {
+        match out.last_mut() {
+            Some(last) if last.1 == s => last.1 = e,
+            _ => out.push((s, e)),
+        }
+    }
+    out
+}
+
+fn segments_table(
+    cut: &RevolutionCut,
+    time: &[f64],
+    fs: Option<f64>,
+    batch_rows: usize,
+) -> Result<Table, StageError> {
+    let revs = &cut.revolutions;
+    let missing = |r: &Revolution| -> u64 {
+        let Some(fs) = fs else { return 0 };
+        (r.start_row + 1..r.end_row)
+            .map(|i| ((time[i] - time[i - 1]) * fs).round() as u64)
+            .map(|steps| steps.saturating_sub(1))
+            .sum()
+    };
+    let first_dir = revs.first().map_or(1, |r| r.direction);
+    let columns: Vec<ArrayRef> = vec![
+        Arc::new(UInt32Array::from_iter_values(
+            (0..revs.len()).map(|i| u32::try_from(i).unwrap_or(u32::MAX)),
+        )),
+        Arc::new(UInt64Array::from_iter_values(
+            revs.iter().map(|r| r.start_row as u64),
+        )),
+        Arc::new(UInt64Array::from_iter_values(
+            revs.iter().map(|r| r.end_row as u64),
+        )),
+        Arc::new(Float64Array::from_iter_values(
+            revs.iter().map(|r| r.start_time),
+        )),
+        Arc::new(Float64Array::from_iter_values(
+            revs.iter().map(Revolution::duration),
+        )),
+        Arc::new(Float64Array::from_iter_values(
+            revs.iter()
+                .map(|r| f64::from(r.direction) * 360.0 / r.duration()),
+        )),
+        Arc::new(UInt64Array::from_iter_values(
+            revs.iter().map(|r| r.rows() as u64),
+        )),
+        Arc::new(UInt64Array::from_iter_values(revs.iter().map(missing))),
+        Arc::new(BooleanArray::from(
+            revs.iter()
+                .map(|r| r.direction != first_dir)
+                .collect::<Vec<_>>(),
+        )),
+    ];
+    Ok(Table::from_columns(
+        segments_schema(),
+        &columns,
+        batch_rows,
+    )?)
+}
