@@ -76,6 +76,8 @@ pub struct AllanParams {
     pub alpha: i32,
     #[serde(default = "default_ci")]
     pub ci: f64,
+    #[serde(default)]
+    pub base_s: Option<f64>,
 }
 
 fn default_taus() -> TausParam {
@@ -107,6 +109,13 @@ pub fn factory() -> TypedFactory<AllanParams> {
                 "power-law noise exponent for the EDF (0 white FM, -1 flicker FM, -2 random walk FM, 1 flicker PM, 2 white PM)",
             ),
             ParamDoc::optional("ci", "float", "0.683", "confidence level of adev_lo..adev_hi"),
+            ParamDoc::optional(
+                "base_s",
+                "float",
+                "the sample time",
+                "unit of the octave/decade/per_decade grids: on full-rate data, `base_s = 1.0` gives the taus of 1-s averages while every start offset contributes (methods.md 12.2: removes the fixed-angle alignment of 1-s blocks at constant rate); a whole number of samples",
+            )
+            .unit("s"),
         ],
         inputs: vec![PortDoc::new("in", "a regularly sampled table")],
         optional_inputs: 0,
@@ -125,6 +134,20 @@ pub fn factory() -> TypedFactory<AllanParams> {
             return Err(vec![ParamError::new(
                 "ci",
                 "must lie strictly between 0 and 1",
+            )]);
+        }
+        if let Some(b) = p.base_s
+            && !(b.is_finite() && b > 0.0)
+        {
+            return Err(vec![ParamError::new(
+                "base_s",
+                "must be a positive number of seconds",
+            )]);
+        }
+        if p.base_s.is_some() && matches!(grid, TauGrid::All | TauGrid::Explicit(_)) {
+            return Err(vec![ParamError::new(
+                "base_s",
+                "applies to the octave, decade and per_decade grids; a list of taus is already in seconds",
             )]);
         }
         if !(-4..=2).contains(&p.alpha) {
@@ -211,6 +234,26 @@ impl Allan {
     }
 }
 
+impl Allan {
+    /// Averaging factors of the grid, in samples of `tau0`; with `base_s`, the grid is laid
+    /// out in units of `base_s` and scaled back to samples.
+    fn factors(&self, n_phase: usize, tau0: f64) -> Result<Vec<usize>, String> {
+        let Some(base) = self.params.base_s else {
+            return averaging_factors(&self.grid, n_phase, tau0).map_err(|e| e.to_string());
+        };
+        let k = (base / tau0).round();
+        if k < 1.0 || (base / tau0 - k).abs() > 1e-6 * k {
+            return Err(format!(
+                "base_s = {base} s is not a whole number of {tau0} s samples"
+            ));
+        }
+        let k = k as usize;
+        let n_base = n_phase.saturating_sub(1) / k + 1;
+        let ms = averaging_factors(&self.grid, n_base, base).map_err(|e| e.to_string())?;
+        Ok(ms.into_iter().map(|m| m * k).collect())
+    }
+}
+
 impl Stage for Allan {
     fn plan(&self, inputs: &[SchemaRef]) -> Result<StagePlan, PlanError> {
         let (unit, _, _) = self.resolve(&inputs[0])?;
@@ -246,7 +289,8 @@ impl Stage for Allan {
                     phase_from_rate(&values, tau0, &mut p);
                     p
                 };
-                let ms = averaging_factors(&self.grid, phase.len(), tau0)
+                let ms = self
+                    .factors(phase.len(), tau0)
                     .map_err(|e| StageError::data(format!("column `{c}`: {e}")))?;
                 let points = oadev_at(&phase, &ms, tau0);
                 Ok(points
@@ -393,5 +437,83 @@ mod tests {
             checked += 1;
         }
         assert_eq!(checked, 8);
+    }
+
+    /// `base_s` lays the octave grid out in seconds of 1-s blocks on full-rate data: the taus
+    /// are those of the 1-s averages, and on white noise both estimate the same variance
+    /// (the full-rate one with more start offsets, so a little more EDF).
+    #[test]
+    fn base_s_gives_the_one_second_taus_from_every_start_offset() {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, StandardNormal};
+        let fs = 200.0;
+        let n = 200 * 4000;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let rate: Vec<f64> = (0..n)
+            .map(|_| {
+                let v: f64 = StandardNormal.sample(&mut rng);
+                v
+            })
+            .collect();
+        let schema = Arc::new(Schema::new_with_metadata(
+            vec![field("g", DataType::Float64, Some("deg/h"))],
+            HashMap::from([(SAMPLE_RATE_KEY.to_owned(), "200".to_owned())]),
+        ));
+        let table =
+            Table::from_columns(schema.clone(), &[f64_array(rate.clone())], 1 << 16).unwrap();
+        let params = sagnac_engine::StageParams::from_table(
+            "columns = [\"g\"]\ntaus = \"octave\"\nbase_s = 1.0"
+                .parse()
+                .unwrap(),
+        );
+        let stage = factory().create(&params, &CreateCtx::default()).unwrap();
+        stage.plan(&[schema]).unwrap();
+        let sinks = CtxSinks::default();
+        let ctx = ExecCtx::new("adev", 1024, vec![None], &[], &sinks);
+        let out = stage
+            .run(&[table], &ctx)
+            .unwrap()
+            .remove(0)
+            .to_batch()
+            .unwrap();
+        let tau = out
+            .column_by_name("tau")
+            .unwrap()
+            .as_primitive::<Float64Type>()
+            .clone();
+        let adev = out
+            .column_by_name("adev")
+            .unwrap()
+            .as_primitive::<Float64Type>()
+            .clone();
+        // The 1-s block means and their octave grid, computed with the kernels.
+        let blocks: Vec<f64> = rate
+            .chunks(200)
+            .map(|c| c.iter().sum::<f64>() / 200.0)
+            .collect();
+        let mut phase = Vec::new();
+        phase_from_rate(&blocks, 1.0, &mut phase);
+        let ms = averaging_factors(&TauGrid::Octave, phase.len(), 1.0).unwrap();
+        let reference = oadev_at(&phase, &ms, 1.0);
+        assert_eq!(tau.len(), reference.len());
+        for (i, r) in reference.iter().enumerate() {
+            assert!(
+                (tau.value(i) - r.tau).abs() < 1e-9,
+                "tau {} vs {}",
+                tau.value(i),
+                r.tau
+            );
+            // Both estimate sigma^2 / (fs tau) for white rate noise; the block estimate has
+            // relative variance ~ 1/(2 (N/m - 1)) in AVAR, so 4 sigma of it in ADEV is
+            // 4 / sqrt(8 (N/m - 1)).
+            let rel = 4.0 / (8.0 * (4000.0 / r.tau - 1.0)).sqrt();
+            assert!(
+                (adev.value(i) / r.adev - 1.0).abs() < rel,
+                "tau {}: {} vs {}",
+                r.tau,
+                adev.value(i),
+                r.adev
+            );
+        }
     }
 }
