@@ -4,4 +4,6 @@
 pub mod allan;
 pub mod allan_fit;
 pub mod block_mean;
+pub mod delay;
+pub mod robust_ls;
 pub mod simulate;

@@ -2,3 +2,4 @@
 
 pub mod average;
 pub mod scale;
+pub mod sync;

@@ -1,0 +1,708 @@
+//! Time delay between the turntable angle record and the integrated gyro angle about the
+//! rotation axis (methods.md section 4), and its compensation.
+//!
+//! Model: the turntable reports `theta_T(t_k) = theta(t_k - tau)` (`tau > 0`: the reported
+//! angle is older than the IMU sample). With `Phi(t_k)` the gyro angle about the rotation axis
+//! accumulated over `(t_0, t_k]` (Earth rate removed by the caller),
+//!
+//! ```text
+//! d_k = Phi(t_k) - [theta_T(t_k) - theta_T(t_0)]
+//!     = c + tau thetadot_k + kappa (theta_T,k - theta_T,0) + b (t_k - t_0) + e_k
+//! ```
+//!
+//! `kappa` and `b` absorb a residual scale factor and bias, `c` the start. `tau` is separable
+//! from `c` only when the rate changes during the record (a spin-up, a reversal): at constant
+//! rate a delay is an angle offset (methods.md 12.5). Angles are compared at sample instants,
+//! never rates (a rate comparison carries a half-sample offset).
+//!
+//! Functions here are plain slice kernels; the `sync` stage decides observability and builds
+//! the axis increments from the gyro columns.
+
+use crate::kernels::robust_ls::{FitError, RobustFit, RobustOptions, robust_fit};
+
+/// Half width of the central difference that gives the table rate, s (methods.md 4).
+pub const RATE_HALF_WINDOW_S: f64 = 0.1;
+
+/// Unwraps an angle reported in `[0, 360)` deg: each step is taken as the multiple of 360 deg
+/// nearest to the step the previous rate predicts over the actual time step, so a wrap is
+/// recognised as such even across lost rows. Without a previous rate (the first step) a step of
+/// more than 180 deg is a wrap.
+pub fn unwrap_deg(time: &[f64], wrapped: &[f64], out: &mut Vec<f64>) {
+    out.clear();
+    out.reserve(wrapped.len());
+    let mut offset = 0.0;
+    for (k, &raw) in wrapped.iter().enumerate() {
+        if k == 0 {
+            out.push(raw);
+            continue;
+        }
+        let prev = out[k - 1];
+        let predicted = if k >= 2 {
+            let rate = (out[k - 1] - out[k - 2]) / (time[k - 1] - time[k - 2]);
+            prev + rate * (time[k] - time[k - 1])
+        } else {
+            prev
+        };
+        let candidate = raw + offset;
+        let turns = ((predicted - candidate) / 360.0).round();
+        offset += 360.0 * turns;
+        out.push(raw + offset);
+    }
+}
+
+/// Table rate at each row from the rows `half_rows` before and after (truncated at the ends):
+/// the slope at `t_k` of the parabola through the three angles, in the actual times. With no
+/// gap that is the plain central difference (the middle angle has weight zero); with a gap in
+/// the window it stays exact for a constant acceleration, where a central difference would give
+/// the rate at the window's midpoint instead. deg/s when the angle is in deg.
+pub fn central_rate(time: &[f64], angle: &[f64], half_rows: usize, out: &mut Vec<f64>) {
+    let n = angle.len();
+    out.clear();
+    out.reserve(n);
+    let h = half_rows.max(1);
+    for k in 0..n {
+        let lo = k.saturating_sub(h);
+        let hi = (k + h).min(n.saturating_sub(1));
+        let (h1, h2) = (time[k] - time[lo], time[hi] - time[k]);
+        let r = if lo == k && hi == k {
+            0.0
+        } else if lo == k {
+            (angle[hi] - angle[k]) / h2
+        } else if hi == k {
+            (angle[k] - angle[lo]) / h1
+        } else {
+            (-angle[lo] * h2 * h2 + angle[k] * (h2 * h2 - h1 * h1) + angle[hi] * h1 * h1)
+                / (h1 * h2 * (h1 + h2))
+        };
+        out.push(r);
+    }
+}
+
+/// The angle difference `d_k` (deg; `d_0 = 0`) from the per-row gyro angle increments about
+/// the axis (deg, each over the row's own nominal interval `(t_k - dt, t_k]`), the unwrapped
+/// table angle and its rate. Returns the number of gaps (time steps longer than 1.5 `dt`).
+///
+/// `rate` serves only the interpolation at gaps: use rates over one row on each side (exact
+/// for a constant acceleration right up to a ramp corner; a smoothed rate is wrong there).
+///
+/// A lost row's pulses are lost, so over a gap the gyro angle of the lost interval is unknown.
+/// The comparison then uses the table only over the interval the next row covers: the table
+/// angle at `t_k - dt` is interpolated between the rows around the gap by a cubic Hermite
+/// polynomial in the angles and rates (exact for a constant acceleration, where a straight line
+/// would leave a step of `a dt^2 / 2` per lost row in a spin-up). That bridges the gap with the
+/// table's own angle, so a gap adds no step to `d`, whatever the delay.
+pub fn angle_difference(
+    time: &[f64],
+    axis_increment: &[f64],
+    table: &[f64],
+    rate: &[f64],
+    dt: f64,
+    out: &mut Vec<f64>,
+) -> usize {
+    out.clear();
+    out.reserve(table.len());
+    let mut gaps = 0;
+    let mut d = 0.0;
+    for k in 0..table.len() {
+        if k > 0 {
+            let h = time[k] - time[k - 1];
+            let table_inc = if h > 1.5 * dt {
+                gaps += 1;
+                let at = hermite(
+                    time[k - 1],
+                    table[k - 1],
+                    rate[k - 1],
+                    time[k],
+                    table[k],
+                    rate[k],
+                    time[k] - dt,
+                );
+                table[k] - at
+            } else {
+                table[k] - table[k - 1]
+            };
+            d += axis_increment[k] - table_inc;
+        }
+        out.push(d);
+    }
+    gaps
+}
+
+/// The delay regressor: the table rate less the rate changes over lost intervals.
+///
+/// Each present row contributes `tau (thetadot(t_k) - thetadot(t_k - dt))` to `d`; over a lost
+/// interval nothing is compared (see [`angle_difference`]), so `d = c + tau (thetadot_k - G_k)`
+/// with `G_k` the sum of the rate changes over the lost parts of the gaps before row `k` (the
+/// rate interpolated linearly across each gap). At constant rate `G = 0`; in a spin-up a lost
+/// row would otherwise bias the delay by about `a dt / Omega` of itself.
+pub fn delay_regressor(time: &[f64], rate: &[f64], dt: f64, out: &mut Vec<f64>) {
+    out.clear();
+    out.reserve(rate.len());
+    let mut lost_change = 0.0;
+    for k in 0..rate.len() {
+        if k > 0 {
+            let h = time[k] - time[k - 1];
+            if h > 1.5 * dt {
+                lost_change += (rate[k] - rate[k - 1]) * (1.0 - dt / h);
+            }
+        }
+        out.push(rate[k] - lost_change);
+    }
+}
+
+/// Regressor columns of the delay fit, in order.
+pub const OFFSET: usize = 0;
+pub const KAPPA: usize = 1;
+pub const BIAS: usize = 2;
+pub const DELAY: usize = 3;
+
+/// Result of [`fit_delay`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct DelayFit {
+    /// `c`, deg.
+    pub offset_deg: f64,
+    /// `kappa`, dimensionless (a scale-factor residual).
+    pub kappa: f64,
+    /// `b`, deg/s.
+    pub bias_deg_s: f64,
+    /// `tau`, s (the fixed value when the delay was given).
+    pub delay_s: f64,
+    /// Serial-correlation-robust standard error of `tau`, s; `None` when it was fixed.
+    pub delay_std_s: Option<f64>,
+    /// The iid standard error, s (diagnostic: too small for correlated residuals).
+    pub delay_std_iid_s: Option<f64>,
+    pub fit: RobustFit,
+}
+
+/// Options of the delay fit's robust least squares, tuned to the residuals of angle
+/// comparisons: blocks of 0.1 s and Bartlett lags over 10 s (see the `sync` coverage study).
+pub fn delay_fit_options(sample_rate_hz: f64) -> RobustOptions {
+    let block = (0.1 * sample_rate_hz).round().max(1.0) as usize;
+    RobustOptions {
+        block_rows: block,
+        lags: 100,
+        ..RobustOptions::default()
+    }
+}
+
+/// Robust least-squares fit of the module's model to `d` (deg), with the table angle `table`
+/// (deg, unwrapped), the delay regressor `rate` (deg/s, from [`delay_regressor`]) and `time`
+/// (s). With `fixed_delay = Some(tau)`
+/// only `c`, `kappa`, `b` are fitted to `d - tau rate`.
+pub fn fit_delay(
+    time: &[f64],
+    d: &[f64],
+    table: &[f64],
+    rate: &[f64],
+    fixed_delay: Option<f64>,
+    opts: &RobustOptions,
+) -> Result<DelayFit, FitError> {
+    let (t0, th0) = (time[0], table[0]);
+    let linear = |k: usize, x: &mut [f64]| {
+        x[OFFSET] = 1.0;
+        x[KAPPA] = table[k] - th0;
+        x[BIAS] = time[k] - t0;
+    };
+    match fixed_delay {
+        None => {
+            let fit = robust_fit(
+                d,
+                4,
+                |k, x| {
+                    linear(k, x);
+                    x[DELAY] = rate[k];
+                },
+                opts,
+            )?;
+            Ok(DelayFit {
+                offset_deg: fit.coef[OFFSET],
+                kappa: fit.coef[KAPPA],
+                bias_deg_s: fit.coef[BIAS],
+                delay_s: fit.coef[DELAY],
+                delay_std_s: Some(fit.std_err(DELAY)),
+                delay_std_iid_s: Some(fit.std_err_iid(DELAY)),
+                fit,
+            })
+        }
+        Some(tau) => {
+            let y: Vec<f64> = d.iter().zip(rate).map(|(d, r)| d - tau * r).collect();
+            let fit = robust_fit(&y, 3, linear, opts)?;
+            Ok(DelayFit {
+                offset_deg: fit.coef[OFFSET],
+                kappa: fit.coef[KAPPA],
+                bias_deg_s: fit.coef[BIAS],
+                delay_s: tau,
+                delay_std_s: None,
+                delay_std_iid_s: None,
+                fit,
+            })
+        }
+    }
+}
+
+/// The exact delay regressor for a delay guess `tau`: the secant
+/// `(theta_T(t + tau) - theta_T(t)) / tau` (interpolated as in [`compensate`]), gap-corrected as
+/// in [`delay_regressor`]. The model `d = tau thetadot` is first order; the secant holds to all
+/// orders (`d = theta_T(t + tau) - theta_T(t)` exactly), which removes the `tau^2 thetaddot / 2`
+/// bias of a spin-up (0.4 us for 1 ms at 30 deg/s^2). `local_rate` as for [`compensate`]; for a
+/// guess of (nearly) zero the secant is the local rate.
+pub fn secant_regressor(
+    time: &[f64],
+    table: &[f64],
+    local_rate: &[f64],
+    tau: f64,
+    dt: f64,
+    out: &mut Vec<f64>,
+) {
+    if tau.abs() < 1e-9 {
+        delay_regressor(time, local_rate, dt, out);
+        return;
+    }
+    let mut shifted = Vec::new();
+    compensate(time, table, local_rate, tau, &mut shifted);
+    let secant: Vec<f64> = shifted
+        .iter()
+        .zip(table)
+        .map(|(c, t)| (c - t) / tau)
+        .collect();
+    delay_regressor(time, &secant, dt, out);
+}
+
+/// Extra variance of `tau` from quantisation frozen while the table stands still.
+///
+/// While the table (and so every gyro counter and the encoder) does not move, the rounding
+/// errors of both angles are one constant per stretch: an offset the model cannot tell from
+/// `c` plus a delay step, so it never shows in the residuals, yet it moves `tau` by up to a
+/// quantum over the rate step. Its size is the quantisation noise seen while moving (where the
+/// same errors are scrambled every sample): `sigma_q^2`, the variance of the residuals on
+/// moving rows after removing their `block`-row means. Rows belong to one frozen stretch while
+/// the table angle stays within `quantum_deg` of the stretch's first row. With `a_k` the
+/// influence of row `k` on `tau` (weight times the `tau` row of `(X^T W X)^-1 x_k`), a
+/// stretch adds `sigma_q^2 ((sum a)^2 - sum a^2)` (the white part is in the sandwich already).
+/// Returns `(variance, sigma_q)`.
+pub fn frozen_quantisation_variance(
+    table: &[f64],
+    fit: &RobustFit,
+    influence: &[f64],
+    quantum_deg: f64,
+    block: usize,
+) -> (f64, f64) {
+    let n = table.len();
+    // Frozen stretches as row ranges (only those of two rows or more matter).
+    let mut runs = Vec::new();
+    let mut start = 0;
+    for k in 1..=n {
+        if k == n || (table[k] - table[start]).abs() >= quantum_deg {
+            if k - start >= 2 {
+                runs.push((start, k));
+            }
+            start = k;
+        }
+    }
+    let mut frozen = vec![false; n];
+    for &(a, b) in &runs {
+        frozen[a..b].fill(true);
+    }
+    let block = block.max(2);
+    let (mut ss, mut count) = (0.0, 0usize);
+    for b0 in (0..n).step_by(block) {
+        let rows: Vec<usize> = (b0..(b0 + block).min(n)).filter(|&k| !frozen[k]).collect();
+        if rows.len() < 2 {
+            continue;
+        }
+        let mean = rows.iter().map(|&k| fit.residuals[k]).sum::<f64>() / rows.len() as f64;
+        ss += rows
+            .iter()
+            .map(|&k| (fit.residuals[k] - mean).powi(2))
+            .sum::<f64>();
+        count += rows.len() - 1;
+    }
+    if count == 0 {
+        return (0.0, 0.0);
+    }
+    let sigma2 = ss / count as f64;
+    let mut extra = 0.0;
+    for &(a, b) in &runs {
+        let s: f64 = influence[a..b].iter().sum();
+        let s2: f64 = influence[a..b].iter().map(|x| x * x).sum();
+        extra += s * s - s2;
+    }
+    (sigma2 * extra.max(0.0), sigma2.sqrt())
+}
+
+/// Estimates the delay: a first fit with the smoothed rate `smooth_rate` as regressor (gap
+/// corrected), then two refits with the exact [`secant_regressor`] at the current estimate.
+/// The standard error is the sandwich one plus [`frozen_quantisation_variance`] (rows frozen
+/// within `quantum_deg`, the quantum of the angle comparison, e.g. the pulse weight).
+// The slices are the columns of one record; a struct for them would only rename them.
+#[allow(clippy::too_many_arguments)]
+pub fn estimate_delay(
+    time: &[f64],
+    d: &[f64],
+    table: &[f64],
+    smooth_rate: &[f64],
+    local_rate: &[f64],
+    dt: f64,
+    quantum_deg: f64,
+    opts: &RobustOptions,
+) -> Result<(DelayFit, f64), FitError> {
+    let mut x = Vec::new();
+    delay_regressor(time, smooth_rate, dt, &mut x);
+    let mut fit = fit_delay(time, d, table, &x, None, opts)?;
+    for _ in 0..2 {
+        secant_regressor(time, table, local_rate, fit.delay_s, dt, &mut x);
+        fit = fit_delay(time, d, table, &x, None, opts)?;
+    }
+    let (t0, th0) = (time[0], table[0]);
+    let b = &fit.fit.bread[DELAY * 4..DELAY * 4 + 4];
+    let influence: Vec<f64> = (0..d.len())
+        .map(|k| {
+            let xk = [1.0, table[k] - th0, time[k] - t0, x[k]];
+            fit.fit.weights[k] * xk.iter().zip(b).map(|(u, v)| u * v).sum::<f64>()
+        })
+        .collect();
+    let block = (1.0 / dt).round() as usize;
+    let (extra, sigma_q) =
+        frozen_quantisation_variance(table, &fit.fit, &influence, quantum_deg, block);
+    let se = fit.delay_std_s.unwrap_or(0.0);
+    fit.delay_std_s = Some((se * se + extra).sqrt());
+    Ok((fit, sigma_q))
+}
+
+/// Fits `c, kappa, b` with the delay fixed at `tau` (the exact secant regressor).
+pub fn fixed_delay(
+    time: &[f64],
+    d: &[f64],
+    table: &[f64],
+    local_rate: &[f64],
+    dt: f64,
+    tau: f64,
+    opts: &RobustOptions,
+) -> Result<DelayFit, FitError> {
+    let mut x = Vec::new();
+    secant_regressor(time, table, local_rate, tau, dt, &mut x);
+    fit_delay(time, d, table, &x, Some(tau), opts)
+}
+
+/// How much the table rate changes beyond what the linear terms absorb: the rms residual of
+/// `rate` regressed (OLS) on `1, theta - theta_0, t - t_0`, deg/s. Zero at constant rate;
+/// this is the signal that makes `tau` observable.
+pub fn rate_change_rms(time: &[f64], table: &[f64], rate: &[f64]) -> Result<f64, FitError> {
+    let (t0, th0) = (time[0], table[0]);
+    let fit = robust_fit(
+        rate,
+        3,
+        |k, x| {
+            x[0] = 1.0;
+            x[1] = table[k] - th0;
+            x[2] = time[k] - t0;
+        },
+        &RobustOptions {
+            huber_c: f64::INFINITY,
+            ..RobustOptions::default()
+        },
+    )?;
+    Ok(fit.residual_rms)
+}
+
+/// Noise of the central-difference rate, deg/s: `1.4826 MAD` of the difference of rates
+/// `2 half_rows` apart, over `sqrt(3)` (the two rates share one angle sample, so their
+/// difference is a second difference of the angle with variance three times a rate's). The
+/// median ignores the few rows in a spin-up or reversal.
+pub fn rate_noise(rate: &[f64], half_rows: usize) -> f64 {
+    let lag = 2 * half_rows.max(1);
+    if rate.len() <= lag {
+        return 0.0;
+    }
+    let mut diff: Vec<f64> = (lag..rate.len())
+        .map(|k| (rate[k] - rate[k - lag]).abs())
+        .collect();
+    let mid = diff.len() / 2;
+    let (_, m, _) = diff.select_nth_unstable_by(mid, f64::total_cmp);
+    1.482_6 * *m / 3f64.sqrt()
+}
+
+/// Cubic Hermite interpolation between `(t0, a0, r0)` and `(t1, a1, r1)` at `t`.
+fn hermite(t0: f64, a0: f64, r0: f64, t1: f64, a1: f64, r1: f64, t: f64) -> f64 {
+    let h = t1 - t0;
+    let s = (t - t0) / h;
+    let (s2, s3) = (s * s, s * s * s);
+    (2.0 * s3 - 3.0 * s2 + 1.0) * a0
+        + (s3 - 2.0 * s2 + s) * h * r0
+        + (-2.0 * s3 + 3.0 * s2) * a1
+        + (s3 - s2) * h * r1
+}
+
+/// Delay compensation (methods.md 4, Eq. 16 analogue): `theta_c(t_k) = theta_T(t_k + tau)`,
+/// interpolated in the actual times of the unwrapped record (so gaps are honoured) and
+/// extrapolated beyond either end with the end's rate. `rate` should be the one-row rate (see
+/// [`angle_difference`]). The interpolation is cubic Hermite in
+/// the angles and rates rather than the straight line of methods.md: identical at constant
+/// rate, and exact in a spin-up, where a line misses by up to `a h^2 / 8` (4e-6 deg per sample
+/// at 30 deg/s^2, 8e-4 deg across three lost rows).
+pub fn compensate(time: &[f64], table: &[f64], rate: &[f64], tau: f64, out: &mut Vec<f64>) {
+    let n = table.len();
+    out.clear();
+    out.reserve(n);
+    if n == 0 {
+        return;
+    }
+    let mut j = 0;
+    for &tk in time {
+        let target = tk + tau;
+        if target <= time[0] {
+            out.push(table[0] + rate[0] * (target - time[0]));
+            continue;
+        }
+        if target >= time[n - 1] {
+            out.push(table[n - 1] + rate[n - 1] * (target - time[n - 1]));
+            continue;
+        }
+        while time[j + 1] < target {
+            j += 1;
+        }
+        while j > 0 && time[j] > target {
+            j -= 1;
+        }
+        out.push(hermite(
+            time[j],
+            table[j],
+            rate[j],
+            time[j + 1],
+            table[j + 1],
+            rate[j + 1],
+            target,
+        ));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use nalgebra::{DMatrix, DVector};
+    use rand::{RngExt, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    use super::*;
+
+    #[test]
+    fn unwrap_undoes_wraps_even_across_a_gap() {
+        let fs = 200.0;
+        // 170 deg/s: 0.85 deg per sample, a lost stretch of 150 rows is 127.5 deg.
+        let time: Vec<f64> = (1..=2000)
+            .filter(|k| !(500..650).contains(k))
+            .map(|k| f64::from(k) / fs)
+            .collect();
+        let truth: Vec<f64> = time.iter().map(|t| 10.0 + 170.0 * t).collect();
+        let wrapped: Vec<f64> = truth.iter().map(|a| a.rem_euclid(360.0)).collect();
+        let mut out = Vec::new();
+        unwrap_deg(&time, &wrapped, &mut out);
+        for (a, b) in out.iter().zip(&truth) {
+            assert!((a - b).abs() < 1e-9, "{a} vs {b}");
+        }
+        // Backwards rotation wraps the other way.
+        let back: Vec<f64> = truth.iter().map(|a| (-a).rem_euclid(360.0)).collect();
+        unwrap_deg(&time, &back, &mut out);
+        for (a, b) in out.iter().zip(&truth) {
+            let want = out[0] - (b - truth[0]);
+            assert!((a - want).abs() < 1e-9, "{a} vs {want}");
+        }
+    }
+
+    #[test]
+    fn central_rate_is_exact_on_quadratics() {
+        let time: Vec<f64> = (0..100).map(|k| f64::from(k) * 0.01).collect();
+        let angle: Vec<f64> = time.iter().map(|t| 3.0 + 2.0 * t + 5.0 * t * t).collect();
+        let mut rate = Vec::new();
+        central_rate(&time, &angle, 10, &mut rate);
+        for k in 10..90 {
+            assert!((rate[k] - (2.0 + 10.0 * time[k])).abs() < 1e-9);
+        }
+    }
+
+    /// Dense reference: the same four regressors solved by nalgebra SVD (no scaling, no IRLS).
+    fn dense_ols(time: &[f64], d: &[f64], table: &[f64], rate: &[f64]) -> DVector<f64> {
+        let n = d.len();
+        let a = DMatrix::from_fn(n, 4, |k, j| match j {
+            0 => 1.0,
+            1 => table[k] - table[0],
+            2 => time[k] - time[0],
+            _ => rate[k],
+        });
+        a.svd(true, true)
+            .solve(&DVector::from_column_slice(d), 1e-300)
+            .unwrap()
+    }
+
+    /// A synthetic record: rest, a 2 s ramp to 60 deg/s, constant; table lagging by `tau`,
+    /// gyro with scale residual and bias, white angle noise `sigma` deg.
+    fn synthetic(tau: f64, sigma: f64, seed: u64) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+        let fs = 200.0;
+        let dt = 1.0 / fs;
+        let angle = |t: f64| {
+            if t < 2.0 {
+                0.0
+            } else if t < 4.0 {
+                15.0 * (t - 2.0).powi(2)
+            } else {
+                60.0 + 60.0 * (t - 4.0)
+            }
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let time: Vec<f64> = (1..=4000).map(|k| f64::from(k) * dt).collect();
+        let table: Vec<f64> = time
+            .iter()
+            .map(|&t| angle(t - tau) + sigma * (rng.random::<f64>() - 0.5) * 12f64.sqrt())
+            .collect();
+        let kappa = 3e-6;
+        let bias = 2e-4;
+        let inc: Vec<f64> = time
+            .iter()
+            .map(|&t| (angle(t) - angle(t - dt)) * (1.0 + kappa) + bias * dt)
+            .collect();
+        (time, inc, table)
+    }
+
+    #[test]
+    fn fit_matches_the_dense_reference_and_recovers_the_delay() {
+        let (time, inc, table) = synthetic(1e-3, 1e-5, 1);
+        let mut rate = Vec::new();
+        central_rate(&time, &table, 20, &mut rate);
+        let mut d = Vec::new();
+        assert_eq!(
+            angle_difference(&time, &inc, &table, &rate, 0.005, &mut d),
+            0
+        );
+        let ols = RobustOptions {
+            huber_c: f64::INFINITY,
+            ..delay_fit_options(200.0)
+        };
+        let fit = fit_delay(&time, &d, &table, &rate, None, &ols).unwrap();
+        let want = dense_ols(&time, &d, &table, &rate);
+        let got = [fit.offset_deg, fit.kappa, fit.bias_deg_s, fit.delay_s];
+        for j in 0..4 {
+            assert!(
+                (got[j] - want[j]).abs() <= 1e-7 * want[j].abs().max(1e-9),
+                "{j}: {} vs {}",
+                got[j],
+                want[j]
+            );
+        }
+        // The smoothed rate is wrong within 0.1 s of the ramp corners (by up to a quarter of
+        // the acceleration times 0.1 s): plain least squares follows those rows (a few us off),
+        // the Huber fit downweights them. The remaining 0.4 us is the second-order term
+        // tau^2 thetaddot / 2 during the ramp, which the first-order model leaves out.
+        assert!((fit.delay_s - 1e-3).abs() < 5e-6, "{}", fit.delay_s);
+        let robust = fit_delay(&time, &d, &table, &rate, None, &delay_fit_options(200.0)).unwrap();
+        assert!((robust.delay_s - 1e-3).abs() < 1e-6, "{}", robust.delay_s);
+        let mut local = Vec::new();
+        central_rate(&time, &table, 1, &mut local);
+        let (exact, _) = estimate_delay(
+            &time,
+            &d,
+            &table,
+            &rate,
+            &local,
+            0.005,
+            1e-5,
+            &delay_fit_options(200.0),
+        )
+        .unwrap();
+        // The secant regressor is exact to all orders: what is left is the noise.
+        assert!((exact.delay_s - 1e-3).abs() < 1e-7, "{}", exact.delay_s);
+        // kappa and b are told apart only by the 2 s rest; the same model error moves kappa.
+        assert!((robust.kappa - 3e-6).abs() < 3e-7, "{}", robust.kappa);
+        assert!(rate_change_rms(&time, &table, &rate).unwrap() > 1.0);
+    }
+
+    #[test]
+    fn a_fixed_delay_fits_only_the_linear_terms() {
+        let (time, inc, table) = synthetic(2e-3, 0.0, 2);
+        let mut rate = Vec::new();
+        central_rate(&time, &table, 20, &mut rate);
+        let mut d = Vec::new();
+        angle_difference(&time, &inc, &table, &rate, 0.005, &mut d);
+        let fit = fit_delay(
+            &time,
+            &d,
+            &table,
+            &rate,
+            Some(2e-3),
+            &delay_fit_options(200.0),
+        )
+        .unwrap();
+        assert_eq!(fit.delay_s, 2e-3);
+        assert!(fit.delay_std_s.is_none());
+        assert!((fit.kappa - 3e-6).abs() < 1e-8, "{}", fit.kappa);
+    }
+
+    #[test]
+    fn a_gap_is_bridged_without_a_step_even_while_accelerating() {
+        // Constant acceleration, gyro exact: d stays zero across lost rows.
+        let dt = 0.005;
+        let time: Vec<f64> = (1..=400)
+            .filter(|k| !(100..103).contains(k) && *k != 200)
+            .map(|k| f64::from(k) * dt)
+            .collect();
+        let angle = |t: f64| 15.0 * t * t;
+        let table: Vec<f64> = time.iter().map(|&t| angle(t - 0.001)).collect();
+        let mut rate = Vec::new();
+        central_rate(&time, &table, 20, &mut rate);
+        let inc: Vec<f64> = time.iter().map(|&t| angle(t) - angle(t - dt)).collect();
+        let mut d = Vec::new();
+        assert_eq!(angle_difference(&time, &inc, &table, &rate, dt, &mut d), 2);
+        // d = tau (regressor_k - regressor_0): the delay only, no steps at the gaps.
+        let mut x = Vec::new();
+        delay_regressor(&time, &rate, dt, &mut x);
+        // (From row 20 on: the first rates are one-sided.)
+        for k in 21..d.len() - 20 {
+            let want = d[20] + 0.001 * (x[k] - x[20]);
+            assert!((d[k] - want).abs() < 1e-10, "{k}: {} vs {want}", d[k]);
+        }
+        // The rate itself is exact across the gaps (a parabola through three rows).
+        for k in 20..time.len() - 20 {
+            assert!((rate[k] - 30.0 * (time[k] - 0.001)).abs() < 1e-9, "{k}");
+        }
+    }
+
+    #[test]
+    fn compensation_interpolates_in_time_and_extrapolates_the_ends() {
+        let time: Vec<f64> = [0.0, 1.0, 2.0, 4.0, 5.0].to_vec();
+        let table: Vec<f64> = time.iter().map(|t| 10.0 * t).collect();
+        let rate = vec![10.0; 5];
+        let mut out = Vec::new();
+        compensate(&time, &table, &rate, 0.5, &mut out);
+        assert_eq!(out, vec![5.0, 15.0, 25.0, 45.0, 55.0]);
+        compensate(&time, &table, &rate, -0.5, &mut out);
+        assert_eq!(out, vec![-5.0, 5.0, 15.0, 35.0, 45.0]);
+    }
+
+    #[test]
+    fn rate_noise_measures_encoder_noise_and_ignores_a_spin_up() {
+        // Gaussian noise: for it 1.4826 MAD is the std (uniform rounding noise reads ~10 % high).
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let normal = rand_distr::Normal::new(0.0, 1.0).unwrap();
+        let dt = 0.005;
+        let sigma = 1e-3;
+        let time: Vec<f64> = (0..40_000).map(|k| f64::from(k) * dt).collect();
+        let table: Vec<f64> = time
+            .iter()
+            .map(|&t| {
+                let a = if t < 1.0 {
+                    0.0
+                } else if t < 3.0 {
+                    15.0 * (t - 1.0).powi(2)
+                } else {
+                    60.0 + 60.0 * (t - 3.0)
+                };
+                a + sigma * rand_distr::Distribution::sample(&normal, &mut rng)
+            })
+            .collect();
+        let mut rate = Vec::new();
+        central_rate(&time, &table, 20, &mut rate);
+        // Rate noise of a difference over 0.2 s: sqrt(2) sigma / 0.2.
+        let want = 2f64.sqrt() * sigma / 0.2;
+        let got = rate_noise(&rate, 20);
+        // 40000 rows: the MAD's sampling error is ~1 % (neighbouring differences overlap).
+        assert!((got / want - 1.0).abs() < 0.05, "{got} vs {want}");
+    }
+}

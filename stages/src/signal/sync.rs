@@ -1,0 +1,945 @@
+//! `sync`: the delay between the turntable angle record and the IMU, estimated from the gyro
+//! angle about the rotation axis, and the turntable angle compensated for it (methods.md 4).
+//!
+//! Conventions (recording-format.md): row `k`'s gyro value is the mean rate over
+//! `(t_{k-1}, t_k]`; `scale` converts pulses with the nominal interval `1/fs`, so the angle
+//! increment of a row is `rate / fs` whatever the actual time step (after a lost row the next
+//! row still covers one sample; the lost interval is bridged, see
+//! [`crate::kernels::delay::angle_difference`]). The gyro angle of the first row lies before
+//! `t_0` and is not used: both angles are accumulated from `t_0`.
+//!
+//! Gyro angle about the rotation axis: `Delta theta^b = (C_b^a)^-1 Delta theta^a`, the rows of
+//! `C_b^a` being the input axes `(sin a cos az_i, sin a sin az_i, cos a)` (tilt `a`, azimuths
+//! `az_i`, in the order of the gyro columns); for the ideal triad the z component is
+//! `(Delta theta_1 + Delta theta_2 + Delta theta_3) / sqrt(3)`. Earth rate about that axis,
+//! `w_ie (-cos L sin beta + sin L cos beta)` (`C_b^n = R_x(beta) R_z(theta)`), is removed.
+
+use std::sync::Arc;
+
+use arrow::array::{ArrayRef, BooleanArray, Float64Array, RecordBatch, StringArray, UInt64Array};
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use nalgebra::Matrix3;
+use sagnac_engine::schema::{field, require_column, sample_rate};
+use sagnac_engine::table::f64_array;
+use sagnac_engine::{
+    CreateCtx, ExecCtx, Needs, ParamDoc, ParamError, PlanError, PortDoc, Stage, StageDoc,
+    StageError, StagePlan, Table, TypedFactory,
+};
+use serde::Deserialize;
+
+use crate::columns::{numeric_columns, unit_in};
+use crate::kernels::delay::{
+    RATE_HALF_WINDOW_S, angle_difference, central_rate, compensate, delay_fit_options,
+    delay_regressor, estimate_delay, fixed_delay, rate_change_rms, rate_noise, unwrap_deg,
+};
+use crate::kernels::simulate::{DEG, EARTH_RATE_RAD_S};
+use crate::units::{Kind, Unit, factor};
+
+/// Schema metadata key with the site latitude (recording format).
+pub const LATITUDE_KEY: &str = "latitude_deg";
+/// Name of the outer-gimbal angle column used for the Earth term when present.
+pub const OUTER_ANGLE_COLUMN: &str = "outer_angle";
+/// Pulse weight assumed for the frozen-quantisation part of the standard error when the
+/// schema has no `pulse_weight_arcsec`, arcsec.
+pub const DEFAULT_QUANTUM_ARCSEC: f64 = 1.0;
+/// Tilt of every gyro axis from the rotation axis in the ideal triad, deg (arccos(1/sqrt 3)).
+pub const IDEAL_TILT_DEG: f64 = 54.735_610_317_245_35;
+
+/// `delay`: estimate it, or a fixed number of seconds.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(untagged)]
+pub enum DelayParam {
+    Fixed(f64),
+    Named(String),
+}
+
+impl Default for DelayParam {
+    fn default() -> Self {
+        Self::Named("estimate".into())
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SyncParams {
+    #[serde(default = "default_gyros")]
+    pub columns: Vec<String>,
+    #[serde(default = "default_time")]
+    pub time: String,
+    #[serde(default = "default_angle")]
+    pub angle: String,
+    #[serde(default = "default_output")]
+    pub output: String,
+    #[serde(default = "default_tilt")]
+    pub tilt_deg: f64,
+    #[serde(default = "default_azimuths")]
+    pub azimuths_deg: Vec<f64>,
+    #[serde(default)]
+    pub latitude_deg: Option<f64>,
+    #[serde(default)]
+    pub outer_angle_deg: Option<f64>,
+    #[serde(default)]
+    pub delay: DelayParam,
+    #[serde(default)]
+    pub fallback_delay_s: Option<f64>,
+    #[serde(default = "default_min_rate_change")]
+    pub min_rate_change_deg_s: f64,
+}
+
+fn default_gyros() -> Vec<String> {
+    ["gyro_x", "gyro_y", "gyro_z"].map(str::to_owned).to_vec()
+}
+fn default_time() -> String {
+    "time".into()
+}
+fn default_angle() -> String {
+    "inner_angle".into()
+}
+fn default_output() -> String {
+    "table_angle".into()
+}
+fn default_tilt() -> f64 {
+    IDEAL_TILT_DEG
+}
+fn default_azimuths() -> Vec<f64> {
+    vec![0.0, 120.0, 240.0]
+}
+fn default_min_rate_change() -> f64 {
+    0.01
+}
+
+pub fn factory() -> TypedFactory<SyncParams> {
+    let doc = StageDoc {
+        kind: "sync".into(),
+        summary: "Delay between the turntable angle and the integrated gyro angle about the rotation axis (robust least squares with a serial-correlation-robust standard error, methods.md 4), and the turntable angle unwrapped and compensated for it. Says so instead of giving a number when the record has no change of rate.".into(),
+        params: vec![
+            ParamDoc::optional("columns", "[string]", "[\"gyro_x\", \"gyro_y\", \"gyro_z\"]", "the three gyro rate columns (any rate unit), in the order of `azimuths_deg`"),
+            ParamDoc::optional("time", "string", "\"time\"", "the time column"),
+            ParamDoc::optional("angle", "string", "\"inner_angle\"", "the turntable angle about the rotation axis (any angle unit, wrapped or not)"),
+            ParamDoc::optional("output", "string", "\"table_angle\"", "name of the new column: the unwrapped, delay-compensated angle"),
+            ParamDoc::optional("tilt_deg", "float", "54.7356 (arccos(1/sqrt 3))", "tilt of each gyro input axis from the rotation axis").unit("deg"),
+            ParamDoc::optional("azimuths_deg", "[float]", "[0, 120, 240]", "azimuth of each gyro axis about the rotation axis, one per column").unit("deg"),
+            ParamDoc::optional("latitude_deg", "float", "file metadata `latitude_deg`; without either no Earth rate is removed (the bias term absorbs it)", "site latitude, for the Earth rate about the axis").unit("deg"),
+            ParamDoc::optional("outer_angle_deg", "float", "the `outer_angle` column if present, else 0", "outer-gimbal angle beta, for the Earth rate about the axis").unit("deg"),
+            ParamDoc::optional("delay", "\"estimate\" | float", "\"estimate\"", "estimate the delay, or apply this one (seconds; positive: the angle record lags)").unit("s"),
+            ParamDoc::optional("fallback_delay_s", "float", "none (no compensation)", "delay to apply when it is not observable").unit("s"),
+            ParamDoc::optional("min_rate_change_deg_s", "float", "0.01", "the delay counts as observable only if the rms change of the table rate (beyond constant rate and the linear terms) is at least this and 10 times the rate noise").unit("deg/s"),
+        ],
+        inputs: vec![PortDoc::new("in", "a recording with gyro rates (after `scale`), time and the turntable angle; schema metadata `sample_rate_hz`")],
+        optional_inputs: 0,
+        outputs: vec![
+            PortDoc::new("main", "the input unchanged plus `table_angle` (Float64, deg): unwrapped and compensated, theta_T(t + delay) by interpolation"),
+            PortDoc::new("delay", "one row: `delay_s, delay_std_s` (s; null when not estimated), `observable`, `applied_delay_s` (s), `source` (estimated | fixed | fallback | none), `residual_rms` (arcsec), `rate_change_deg_s, rate_noise_deg_s` (deg/s), `delay_std_iid_s` (s), `kappa_ppm`, `bias_deg_h`, `rows, gaps, downweighted`"),
+            PortDoc::new("difference", "for a plot, about 10 Hz: `time` (s), `before`, `after` (arcsec): the angle difference gyro - table with the fitted scale and bias terms and the mean removed, before and after compensation"),
+        ],
+        example: "[stages.sync]\ntype = \"sync\"\ninputs = [\"rate\"]\nparams = { columns = [\"gyro_x\", \"gyro_y\", \"gyro_z\"], angle = \"inner_angle\" }\n".into(),
+    };
+    TypedFactory::new(doc, |p: SyncParams, _ctx: &CreateCtx| {
+        let mut errors = Vec::new();
+        let fixed = match &p.delay {
+            DelayParam::Named(s) if s == "estimate" => None,
+            DelayParam::Fixed(x) if x.is_finite() => Some(*x),
+            _ => {
+                errors.push(ParamError::new(
+                    "delay",
+                    "use \"estimate\" or a finite number of seconds",
+                ));
+                None
+            }
+        };
+        if p.columns.len() != 3 {
+            errors.push(ParamError::new(
+                "columns",
+                format!(
+                    "{} columns given; the axis angle needs the three gyros",
+                    p.columns.len()
+                ),
+            ));
+        }
+        if p.azimuths_deg.len() != p.columns.len() || p.azimuths_deg.iter().any(|a| !a.is_finite())
+        {
+            errors.push(ParamError::new(
+                "azimuths_deg",
+                format!(
+                    "{} finite azimuths needed, one per gyro column",
+                    p.columns.len()
+                ),
+            ));
+        }
+        if !p.tilt_deg.is_finite() {
+            errors.push(ParamError::new("tilt_deg", "must be finite"));
+        }
+        if let Some(l) = p.latitude_deg
+            && !(-90.0..=90.0).contains(&l)
+        {
+            errors.push(ParamError::new("latitude_deg", "must be in [-90, 90]"));
+        }
+        if p.outer_angle_deg.is_some_and(|b| !b.is_finite()) {
+            errors.push(ParamError::new("outer_angle_deg", "must be finite"));
+        }
+        if p.fallback_delay_s.is_some_and(|d| !d.is_finite()) {
+            errors.push(ParamError::new("fallback_delay_s", "must be finite"));
+        }
+        if !(p.min_rate_change_deg_s.is_finite() && p.min_rate_change_deg_s >= 0.0) {
+            errors.push(ParamError::new("min_rate_change_deg_s", "must be >= 0"));
+        }
+        let weights = if errors.is_empty() {
+            match axis_weights(p.tilt_deg, &p.azimuths_deg) {
+                Some(w) => w,
+                None => {
+                    errors.push(ParamError::new(
+                        "tilt_deg",
+                        "the gyro axes are linearly dependent (tilt 0 or 90 deg, or equal azimuths): no axis angle can be formed",
+                    ));
+                    [0.0; 3]
+                }
+            }
+        } else {
+            [0.0; 3]
+        };
+        if !errors.is_empty() {
+            return Err(errors);
+        }
+        Ok(Box::new(SyncStage {
+            params: p,
+            fixed,
+            weights,
+        }) as Box<dyn Stage>)
+    })
+}
+
+/// The z row of `(C_b^a)^-1`: weights of the gyro angles in the angle about the axis.
+pub fn axis_weights(tilt_deg: f64, azimuths_deg: &[f64]) -> Option<[f64; 3]> {
+    let (st, ct) = (tilt_deg * DEG).sin_cos();
+    let c = Matrix3::from_fn(|i, j| {
+        let (sa, ca) = (azimuths_deg[i] * DEG).sin_cos();
+        [st * ca, st * sa, ct][j]
+    });
+    // Conditioning guard: a nearly singular triad would amplify noise without bound.
+    let svd = c.svd(false, false);
+    let (smax, smin) = (svd.singular_values.max(), svd.singular_values.min());
+    if smin <= 1e-6 * smax {
+        return None;
+    }
+    let inv = c.try_inverse()?;
+    Some([inv[(2, 0)], inv[(2, 1)], inv[(2, 2)]])
+}
+
+#[derive(Debug)]
+pub struct SyncStage {
+    params: SyncParams,
+    fixed: Option<f64>,
+    weights: [f64; 3],
+}
+
+/// What planning resolved.
+struct Resolved {
+    /// Per gyro: factor to deg/s.
+    gyro_to_deg_s: Vec<f64>,
+    angle_to_deg: f64,
+    time_to_s: f64,
+    fs: f64,
+    latitude_deg: Option<f64>,
+    /// Use the `outer_angle` column (factor to deg) for the Earth term.
+    outer_column: Option<f64>,
+    /// Quantum of the angle comparison (the largest pulse weight), deg.
+    quantum_deg: f64,
+}
+
+fn nullable(name: &str, dt: DataType, unit: Option<&str>) -> Field {
+    let f = field(name, dt, unit);
+    let md = f.metadata().clone();
+    Field::new(name, f.data_type().clone(), true).with_metadata(md)
+}
+
+fn delay_schema() -> SchemaRef {
+    Arc::new(Schema::new(vec![
+        nullable("delay_s", DataType::Float64, Some("s")),
+        nullable("delay_std_s", DataType::Float64, Some("s")),
+        Field::new("observable", DataType::Boolean, false),
+        field("applied_delay_s", DataType::Float64, Some("s")),
+        Field::new("source", DataType::Utf8, false),
+        field("residual_rms", DataType::Float64, Some("arcsec")),
+        field("rate_change_deg_s", DataType::Float64, Some("deg/s")),
+        field("rate_noise_deg_s", DataType::Float64, Some("deg/s")),
+        nullable("delay_std_iid_s", DataType::Float64, Some("s")),
+        field("kappa_ppm", DataType::Float64, Some("ppm")),
+        field("bias_deg_h", DataType::Float64, Some("deg/h")),
+        Field::new("rows", DataType::UInt64, false),
+        Field::new("gaps", DataType::UInt64, false),
+        Field::new("downweighted", DataType::UInt64, false),
+    ]))
+}
+
+fn difference_schema() -> SchemaRef {
+    Arc::new(Schema::new(vec![
+        field("time", DataType::Float64, Some("s")),
+        field("before", DataType::Float64, Some("arcsec")),
+        field("after", DataType::Float64, Some("arcsec")),
+    ]))
+}
+
+impl SyncStage {
+    fn resolve(&self, schema: &Schema) -> Result<(Resolved, Vec<String>), PlanError> {
+        let p = &self.params;
+        let mut errors = Vec::new();
+        let mut warnings = Vec::new();
+        let time_to_s = match require_column(schema, &p.time, &[DataType::Float64], Some("time")) {
+            Ok(f) => match sagnac_engine::schema::unit_of(f) {
+                None => 1.0,
+                Some(_) => match unit_in(f, &[Kind::Time], "time") {
+                    Ok(u) => u.si,
+                    Err(e) => {
+                        errors.push(e);
+                        1.0
+                    }
+                },
+            },
+            Err(e) => {
+                errors.push(e);
+                1.0
+            }
+        };
+        let mut gyro_to_deg_s = Vec::new();
+        match numeric_columns(schema, &p.columns, "columns") {
+            Ok(fields) => {
+                for (i, f) in fields.iter().enumerate() {
+                    match unit_in(f, &[Kind::Rate], &format!("columns[{i}]")) {
+                        Ok(u) => gyro_to_deg_s.push(factor(u.name, "deg/s").expect("rate")),
+                        Err(e) => errors.push(e),
+                    }
+                }
+            }
+            Err(e) => errors.push(e),
+        }
+        let angle_to_deg = match numeric_columns(schema, std::slice::from_ref(&p.angle), "angle") {
+            Ok(f) => match unit_in(f[0], &[Kind::Angle], "angle") {
+                Ok(u) => factor(u.name, "deg").expect("angle"),
+                Err(e) => {
+                    errors.push(e);
+                    1.0
+                }
+            },
+            Err(e) => {
+                errors.push(e.at_param(Some("angle")));
+                1.0
+            }
+        };
+        if schema.field_with_name(&p.output).is_ok() {
+            errors.push(
+                PlanError::invalid(format!(
+                    "the input already has a column `{}`; choose another `output`",
+                    p.output
+                ))
+                .at_param(Some("output")),
+            );
+        }
+        let fs = sample_rate(schema);
+        if fs.is_none() {
+            errors.push(PlanError::invalid(
+                "the input has no sample rate (schema metadata `sample_rate_hz`); give it in `read`",
+            ));
+        }
+        let latitude_deg = match p.latitude_deg {
+            Some(l) => Some(l),
+            None => match schema.metadata().get(LATITUDE_KEY) {
+                Some(text) => match text.trim().parse::<f64>() {
+                    Ok(l) if (-90.0..=90.0).contains(&l) => Some(l),
+                    _ => {
+                        errors.push(
+                            PlanError::invalid(format!(
+                                "file metadata `{LATITUDE_KEY}` = `{text}` is not a latitude in [-90, 90]; set `latitude_deg`"
+                            ))
+                            .at_param(Some("latitude_deg")),
+                        );
+                        None
+                    }
+                },
+                None => {
+                    warnings.push(format!(
+                        "no latitude (param `latitude_deg` or file metadata `{LATITUDE_KEY}`): Earth rate is not removed; the bias term absorbs it and the delay is unaffected"
+                    ));
+                    None
+                }
+            },
+        };
+        let outer_column = if p.outer_angle_deg.is_some() {
+            None
+        } else {
+            schema
+                .field_with_name(OUTER_ANGLE_COLUMN)
+                .ok()
+                .and_then(|f| {
+                    let u = sagnac_engine::schema::unit_of(f).and_then(Unit::parse)?;
+                    (u.kind == Kind::Angle
+                        && sagnac_engine::schema::NUMERIC.contains(f.data_type()))
+                    .then(|| factor(u.name, "deg").expect("angle"))
+                })
+        };
+        // The counters' quantum: the file's pulse weights (kept in the schema by `scale`).
+        let quantum_deg = schema
+            .metadata()
+            .get(crate::signal::scale::PULSE_WEIGHT_KEY)
+            .and_then(|t| crate::columns::PerColumn::parse_text(t))
+            .and_then(|w| w.resolve(1).ok().or_else(|| w.resolve(3).ok()))
+            .map_or(DEFAULT_QUANTUM_ARCSEC, |w| {
+                w.iter().copied().fold(0.0, f64::max)
+            })
+            / 3600.0;
+        PlanError::collect(errors)?;
+        Ok((
+            Resolved {
+                quantum_deg,
+                gyro_to_deg_s,
+                angle_to_deg,
+                time_to_s,
+                fs: fs.expect("checked"),
+                latitude_deg,
+                outer_column,
+            },
+            warnings,
+        ))
+    }
+
+    fn main_schema(&self, schema: &Schema) -> SchemaRef {
+        let mut fields: Vec<Field> = schema.fields().iter().map(|f| f.as_ref().clone()).collect();
+        fields.push(field(&self.params.output, DataType::Float64, Some("deg")));
+        Arc::new(Schema::new_with_metadata(fields, schema.metadata().clone()))
+    }
+}
+
+impl Stage for SyncStage {
+    fn plan(&self, inputs: &[SchemaRef]) -> Result<StagePlan, PlanError> {
+        let schema = &inputs[0];
+        let (r, warnings) = self.resolve(schema)?;
+        let mut needs = self.params.columns.clone();
+        needs.push(self.params.time.clone());
+        needs.push(self.params.angle.clone());
+        if r.outer_column.is_some() {
+            needs.push(OUTER_ANGLE_COLUMN.to_owned());
+        }
+        let mut plan = StagePlan::new(vec![
+            self.main_schema(schema),
+            delay_schema(),
+            difference_schema(),
+        ])
+        .needs(vec![Needs::Columns {
+            columns: needs,
+            passthrough: true,
+        }])
+        .whole_series();
+        for w in warnings {
+            plan = plan.warn(w);
+        }
+        Ok(plan)
+    }
+
+    fn run(&self, inputs: &[Table], ctx: &ExecCtx) -> Result<Vec<Table>, StageError> {
+        let input = &inputs[0];
+        let (r, _) = self
+            .resolve(input.schema())
+            .map_err(|e| StageError::Internal(e.to_string()))?;
+        let p = &self.params;
+        let time: Vec<f64> = input
+            .f64_values(&p.time)?
+            .into_iter()
+            .map(|t| t * r.time_to_s)
+            .collect();
+        let n = time.len();
+        if n < 10 {
+            return Err(StageError::data(format!(
+                "{n} rows are too few to estimate a delay"
+            )));
+        }
+        if let Some(k) =
+            (1..n).find(|&k| time[k].partial_cmp(&time[k - 1]) != Some(std::cmp::Ordering::Greater))
+        {
+            return Err(StageError::data(format!(
+                "time does not increase at row {k} (time {} s)",
+                time[k]
+            )));
+        }
+        let wrapped: Vec<f64> = input
+            .f64_values(&p.angle)?
+            .into_iter()
+            .map(|a| a * r.angle_to_deg)
+            .collect();
+        if let Some(k) = wrapped.iter().position(|a| !a.is_finite()) {
+            return Err(StageError::data(format!(
+                "column `{}` is not finite at row {k}",
+                p.angle
+            )));
+        }
+        let dt = 1.0 / r.fs;
+
+        // Gyro angle about the axis per row, Earth rate removed.
+        let earth = r.latitude_deg.map(|l| {
+            let w = EARTH_RATE_RAD_S / DEG; // deg/s
+            let lr = l * DEG;
+            (w * lr.cos(), w * lr.sin())
+        });
+        let outer: Option<Vec<f64>> = match r.outer_column {
+            Some(f) => Some(
+                input
+                    .f64_values(OUTER_ANGLE_COLUMN)?
+                    .into_iter()
+                    .map(|b| b * f)
+                    .collect(),
+            ),
+            None => None,
+        };
+        let beta_const = p.outer_angle_deg.unwrap_or(0.0);
+        let mut inc = vec![0.0; n];
+        for (i, c) in p.columns.iter().enumerate() {
+            let v = input.f64_values(c)?;
+            if let Some(k) = v.iter().position(|x| !x.is_finite()) {
+                return Err(StageError::data(format!(
+                    "column `{c}` is not finite at row {k}"
+                )));
+            }
+            let w = self.weights[i] * r.gyro_to_deg_s[i] * dt;
+            for (s, x) in inc.iter_mut().zip(&v) {
+                *s += w * x;
+            }
+        }
+        if let Some((wn, wu)) = earth {
+            for (k, s) in inc.iter_mut().enumerate() {
+                let beta = outer.as_ref().map_or(beta_const, |o| o[k]) * DEG;
+                *s -= (-wn * beta.sin() + wu * beta.cos()) * dt;
+            }
+        }
+
+        let mut table = Vec::new();
+        unwrap_deg(&time, &wrapped, &mut table);
+        let half_rows = (RATE_HALF_WINDOW_S * r.fs).round().max(1.0) as usize;
+        let mut rate = Vec::new();
+        central_rate(&time, &table, half_rows, &mut rate);
+        // One-row rates for interpolation (exact to a ramp corner), smoothed ones as regressor.
+        let mut local_rate = Vec::new();
+        central_rate(&time, &table, 1, &mut local_rate);
+        let mut d = Vec::new();
+        let gaps = angle_difference(&time, &inc, &table, &local_rate, dt, &mut d);
+        if gaps > 0 {
+            ctx.warn(format!(
+                "{gaps} gaps in time (lost rows): each lost row's gyro angle is bridged with the turntable's"
+            ));
+        }
+
+        let fit_err = |e: crate::kernels::robust_ls::FitError| {
+            StageError::data(format!("the delay fit failed: {e}"))
+        };
+        let mut regressor = Vec::new();
+        delay_regressor(&time, &rate, dt, &mut regressor);
+        let rate_change = rate_change_rms(&time, &table, &regressor).map_err(fit_err)?;
+        let noise = rate_noise(&rate, half_rows);
+        let observable = rate_change >= p.min_rate_change_deg_s.max(10.0 * noise);
+        let opts = delay_fit_options(r.fs);
+        let (fit, estimated, source) = match self.fixed {
+            Some(tau) => (
+                fixed_delay(&time, &d, &table, &local_rate, dt, tau, &opts).map_err(fit_err)?,
+                false,
+                "fixed",
+            ),
+            None if observable => (
+                estimate_delay(
+                    &time,
+                    &d,
+                    &table,
+                    &rate,
+                    &local_rate,
+                    dt,
+                    r.quantum_deg,
+                    &opts,
+                )
+                .map_err(fit_err)?
+                .0,
+                true,
+                "estimated",
+            ),
+            None => {
+                let (tau, source) = match p.fallback_delay_s {
+                    Some(t) => (t, "fallback"),
+                    None => (0.0, "none"),
+                };
+                ctx.warn(format!(
+                    "the delay is not observable: the table rate changes by {rate_change:.3e} deg/s rms beyond constant rate, below {:.3e} deg/s (a delay at constant rate is an angle offset; a spin-up or reversal in the record makes it observable); {}",
+                    p.min_rate_change_deg_s.max(10.0 * noise),
+                    if source == "fallback" {
+                        format!("applying `fallback_delay_s` = {tau} s")
+                    } else {
+                        "no compensation applied".to_owned()
+                    }
+                ));
+                (
+                    fixed_delay(&time, &d, &table, &local_rate, dt, tau, &opts).map_err(fit_err)?,
+                    false,
+                    source,
+                )
+            }
+        };
+        if estimated && !fit.fit.converged {
+            ctx.warn("the robust delay fit did not converge in its iteration limit");
+        }
+        let applied = fit.delay_s;
+        let mut compensated = Vec::new();
+        compensate(&time, &table, &local_rate, applied, &mut compensated);
+
+        // Main: the input columns untouched plus the new one, sliced along the input batches.
+        let main_schema = self.main_schema(input.schema());
+        let new_col = Float64Array::from(compensated.clone());
+        let mut start = 0;
+        let mut batches = Vec::with_capacity(input.batches().len());
+        for b in input.batches() {
+            let mut cols = b.columns().to_vec();
+            cols.push(Arc::new(new_col.slice(start, b.num_rows())) as ArrayRef);
+            start += b.num_rows();
+            batches.push(RecordBatch::try_new(main_schema.clone(), cols)?);
+        }
+        let main = Table::new(main_schema, batches)?;
+
+        let to_arcsec = 3600.0;
+        let delay_cols: Vec<ArrayRef> = vec![
+            Arc::new(Float64Array::from(vec![estimated.then_some(fit.delay_s)])),
+            Arc::new(Float64Array::from(vec![if estimated {
+                fit.delay_std_s
+            } else {
+                None
+            }])),
+            Arc::new(BooleanArray::from(vec![observable])),
+            f64_array(vec![applied]),
+            Arc::new(StringArray::from(vec![source])),
+            f64_array(vec![fit.fit.residual_rms * to_arcsec]),
+            f64_array(vec![rate_change]),
+            f64_array(vec![noise]),
+            Arc::new(Float64Array::from(vec![if estimated {
+                fit.delay_std_iid_s
+            } else {
+                None
+            }])),
+            f64_array(vec![fit.kappa * 1e6]),
+            f64_array(vec![fit.bias_deg_s * 3600.0]),
+            Arc::new(UInt64Array::from(vec![n as u64])),
+            Arc::new(UInt64Array::from(vec![gaps as u64])),
+            Arc::new(UInt64Array::from(vec![fit.fit.downweighted as u64])),
+        ];
+        let delay = Table::from_columns(delay_schema(), &delay_cols, ctx.batch_rows)?;
+
+        // Before / after: d with the fitted linear terms and the mean removed.
+        let mut d_after = Vec::new();
+        angle_difference(&time, &inc, &compensated, &local_rate, dt, &mut d_after);
+        let linear =
+            |k: usize| fit.kappa * (table[k] - table[0]) + fit.bias_deg_s * (time[k] - time[0]);
+        let centred = |v: &[f64]| -> Vec<f64> {
+            let r: Vec<f64> = (0..n).map(|k| v[k] - linear(k)).collect();
+            let mean = r.iter().sum::<f64>() / n as f64;
+            r.into_iter().map(|x| (x - mean) * to_arcsec).collect()
+        };
+        let before = centred(&d);
+        let after = centred(&d_after);
+        let step = (r.fs / 10.0).round().max(1.0) as usize;
+        let pick = |v: &[f64]| f64_array(v.iter().step_by(step).copied().collect());
+        let diff_cols: Vec<ArrayRef> = vec![pick(&time), pick(&before), pick(&after)];
+        let difference = Table::from_columns(difference_schema(), &diff_cols, ctx.batch_rows)?;
+        Ok(vec![main, delay, difference])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use sagnac_engine::stage::CtxSinks;
+    use sagnac_engine::{StageFactory, StageParams};
+
+    use super::*;
+    use crate::io::recording::recording_table;
+    use crate::kernels::simulate::{Mode, SimParams, Truth, simulate};
+
+    /// Runs a stage from its factory on `inputs`; returns the outputs and the warnings.
+    pub(crate) fn run_stage<P: serde::de::DeserializeOwned + 'static>(
+        factory: &TypedFactory<P>,
+        params: &str,
+        inputs: &[Table],
+    ) -> Result<(Vec<Table>, Vec<String>), String> {
+        let p = StageParams::from_table(params.parse().map_err(|e| format!("{e}"))?);
+        let stage = factory.create(&p, &CreateCtx::default()).map_err(|e| {
+            e.iter()
+                .map(|e| format!("{}: {}", e.path, e.message))
+                .collect::<Vec<_>>()
+                .join("; ")
+        })?;
+        let schemas: Vec<SchemaRef> = inputs.iter().map(|t| t.schema().clone()).collect();
+        let plan = stage.plan(&schemas).map_err(|e| {
+            let at = e.param().map(str::to_owned);
+            format!("{e} (at {at:?})")
+        })?;
+        let sinks = CtxSinks::default();
+        let ctx = ExecCtx::new("s", 4096, vec![None; plan.outputs.len()], &[], &sinks);
+        let out = stage.run(inputs, &ctx).map_err(|e| e.to_string())?;
+        for (t, s) in out.iter().zip(&plan.outputs) {
+            assert_eq!(
+                t.schema().fields(),
+                s.fields(),
+                "output schema differs from the plan"
+            );
+        }
+        let mut warnings = plan.warnings;
+        warnings.extend(sinks.warnings());
+        Ok((out, warnings))
+    }
+
+    /// A simulated rate-biased record scaled to deg/h (rest, spin-up to 60 deg/s, constant).
+    fn scaled(params: &SimParams) -> (Table, Truth) {
+        let (raw, truth) = recording_table(simulate(params).unwrap(), 4096).unwrap();
+        let (mut out, _) = run_stage(
+            &crate::signal::scale::factory(),
+            "columns = [\"gyro_x\", \"gyro_y\", \"gyro_z\"]\nto = \"deg/h\"",
+            &[raw],
+        )
+        .unwrap();
+        (out.remove(0), truth)
+    }
+
+    fn sim(seed: u64, duration_s: f64) -> SimParams {
+        SimParams {
+            seed,
+            duration_s,
+            mode: Mode::RateBiased,
+            inner_rate_deg_s: 60.0,
+            delay_s: 1e-3,
+            accelerometers: false,
+            ..SimParams::default()
+        }
+    }
+
+    fn value(t: &Table, c: &str) -> Option<f64> {
+        let col = t.column(c).unwrap();
+        let a = col.as_any().downcast_ref::<Float64Array>().unwrap();
+        (!arrow::array::Array::is_null(a, 0)).then(|| a.value(0))
+    }
+
+    fn flag(t: &Table, c: &str) -> bool {
+        let col = t.column(c).unwrap();
+        col.as_any()
+            .downcast_ref::<BooleanArray>()
+            .unwrap()
+            .value(0)
+    }
+
+    fn rows(t: &Table, from: usize) -> Table {
+        let b = t.to_batch().unwrap();
+        let b = b.slice(from, b.num_rows() - from);
+        Table::new(t.schema().clone(), vec![b]).unwrap()
+    }
+
+    #[test]
+    fn ideal_triad_weights_are_the_mean_over_sqrt3() {
+        let w = axis_weights(IDEAL_TILT_DEG, &[0.0, 120.0, 240.0]).unwrap();
+        for x in w {
+            assert!((x - 1.0 / 3f64.sqrt()).abs() < 1e-12, "{w:?}");
+        }
+        // A non-ideal triad: the weights invert C_b^a (slow oracle: solve C^T w = e_z).
+        let az = [3.0, 118.0, 245.0];
+        let w = axis_weights(50.0, &az).unwrap();
+        for j in 0..3 {
+            let s: f64 = (0..3)
+                .map(|i| {
+                    let u = [
+                        (50.0 * DEG).sin() * (az[i] * DEG).cos(),
+                        (50.0 * DEG).sin() * (az[i] * DEG).sin(),
+                        (50.0 * DEG).cos(),
+                    ];
+                    w[i] * u[j]
+                })
+                .sum();
+            assert!((s - if j == 2 { 1.0 } else { 0.0 }).abs() < 1e-12);
+        }
+        assert!(axis_weights(0.0, &[0.0, 120.0, 240.0]).is_none());
+    }
+
+    #[test]
+    fn a_one_ms_delay_is_recovered_within_ten_microseconds() {
+        let (rec, truth) = scaled(&sim(1, 120.0));
+        let (out, warnings) = run_stage(&factory(), "", std::slice::from_ref(&rec)).unwrap();
+        let delay = &out[1];
+        assert!(flag(delay, "observable"));
+        let tau = value(delay, "delay_s").unwrap();
+        let se = value(delay, "delay_std_s").unwrap();
+        assert!((tau - truth.delay_s).abs() < 1e-5, "tau {tau}");
+        assert!(se > 0.0 && se < 1e-5, "se {se}");
+        assert!(warnings.is_empty(), "{warnings:?}");
+        // The compensated angle is the true (undelayed) table angle to the encoder resolution.
+        let main = &out[0];
+        assert_eq!(main.num_rows(), rec.num_rows());
+        let time = main.f64_values("time").unwrap();
+        let angle = main.f64_values("table_angle").unwrap();
+        let worst = time
+            .iter()
+            .zip(&angle)
+            .skip(1)
+            .take(time.len() - 2)
+            .map(|(&t, &a)| (a - truth.inner_angle_deg_at(t)).abs())
+            .fold(0.0, f64::max);
+        // Encoder rounding (5e-5 deg at most) and the delay estimate's error (60 deg/s x 1e-5 s).
+        assert!(worst < 1e-4, "worst {worst} deg");
+        // Passthrough columns keep their buffers.
+        let a = rec.batches()[0].column(1).to_data();
+        let b = main.batches()[0].column(1).to_data();
+        assert_eq!(a.buffers()[0].as_ptr(), b.buffers()[0].as_ptr());
+        // After compensation the angle difference is at the noise level, before it shows the
+        // 60 deg/s x 1 ms = 216 arcsec step of the spin-up.
+        let diff = &out[2];
+        let before = diff.f64_values("before").unwrap();
+        let after = diff.f64_values("after").unwrap();
+        let span = |v: &[f64]| {
+            v.iter().copied().fold(f64::MIN, f64::max) - v.iter().copied().fold(f64::MAX, f64::min)
+        };
+        assert!(span(&before) > 150.0, "{}", span(&before));
+        assert!(span(&after) < 10.0, "{}", span(&after));
+        assert!((diff.num_rows() as f64 - 1200.0).abs() < 2.0);
+    }
+
+    #[test]
+    fn a_record_without_a_change_of_rate_reports_no_delay() {
+        let (rec, _) = scaled(&sim(2, 60.0));
+        // Rows after the spin-up (5 s rest + 2 s ramp): the record starts mid-rotation.
+        let cropped = rows(&rec, 1600);
+        let (out, warnings) = run_stage(&factory(), "", std::slice::from_ref(&cropped)).unwrap();
+        let delay = &out[1];
+        assert!(!flag(delay, "observable"));
+        assert_eq!(value(delay, "delay_s"), None);
+        assert_eq!(value(delay, "delay_std_s"), None);
+        assert_eq!(value(delay, "applied_delay_s"), Some(0.0));
+        assert!(value(delay, "rate_change_deg_s").unwrap() < 0.01);
+        assert!(
+            warnings.iter().any(|w| w.contains("not observable")),
+            "{warnings:?}"
+        );
+        // The fallback delay is applied instead.
+        let (out, _) = run_stage(&factory(), "fallback_delay_s = 0.002", &[cropped]).unwrap();
+        assert_eq!(value(&out[1], "applied_delay_s"), Some(0.002));
+        let time = out[0].f64_values("time").unwrap();
+        let raw = out[0].f64_values("inner_angle").unwrap();
+        let comp = out[0].f64_values("table_angle").unwrap();
+        // 60 deg/s x 2 ms = 0.12 deg ahead (modulo the unwrap).
+        let k = time.len() / 2;
+        let shift = (comp[k] - raw[k]).rem_euclid(360.0);
+        assert!((shift - 0.12).abs() < 2e-4, "{shift}");
+    }
+
+    #[test]
+    fn a_fixed_delay_is_applied_and_not_estimated() {
+        let (rec, _) = scaled(&sim(3, 30.0));
+        let (out, _) = run_stage(&factory(), "delay = 0.0015", &[rec]).unwrap();
+        let delay = &out[1];
+        assert_eq!(value(delay, "delay_s"), None);
+        assert_eq!(value(delay, "applied_delay_s"), Some(0.0015));
+        let src = delay.column("source").unwrap();
+        assert_eq!(
+            src.as_any().downcast_ref::<StringArray>().unwrap().value(0),
+            "fixed"
+        );
+    }
+
+    #[test]
+    fn lost_rows_and_wraps_do_not_disturb_the_estimate() {
+        let mut p = sim(4, 60.0);
+        // 60 deg/s: the angle wraps every 6 s; lose rows in the rest, the ramp and the run.
+        p.dropped_rows = vec![300, 1100, 1101, 1250, 4000, 4001, 4002, 9000];
+        let (rec, truth) = scaled(&p);
+        let (out, warnings) = run_stage(&factory(), "", &[rec]).unwrap();
+        let tau = value(&out[1], "delay_s").unwrap();
+        assert!((tau - truth.delay_s).abs() < 1e-5, "tau {tau}");
+        let gaps = out[1].column("gaps").unwrap();
+        assert_eq!(
+            gaps.as_any()
+                .downcast_ref::<UInt64Array>()
+                .unwrap()
+                .value(0),
+            5
+        );
+        assert!(
+            warnings.iter().any(|w| w.contains("5 gaps")),
+            "{warnings:?}"
+        );
+        let time = out[0].f64_values("time").unwrap();
+        let angle = out[0].f64_values("table_angle").unwrap();
+        for (&t, &a) in time.iter().zip(&angle).skip(1).take(time.len() - 2) {
+            assert!((a - truth.inner_angle_deg_at(t)).abs() < 1e-4, "t {t}");
+        }
+    }
+
+    #[test]
+    fn bad_inputs_are_plan_errors_naming_the_parameter() {
+        let (rec, _) = scaled(&sim(5, 2.0));
+        let e = run_stage(&factory(), "angle = \"nope\"", std::slice::from_ref(&rec)).unwrap_err();
+        assert!(
+            e.contains("missing column `nope`") && e.contains("angle"),
+            "{e}"
+        );
+        let e = run_stage(
+            &factory(),
+            "angle = \"temperature\"",
+            std::slice::from_ref(&rec),
+        )
+        .unwrap_err();
+        assert!(e.contains("unit `degC`"), "{e}");
+        let e = run_stage(
+            &factory(),
+            "columns = [\"gyro_x\", \"gyro_y\", \"inner_angle\"]",
+            std::slice::from_ref(&rec),
+        )
+        .unwrap_err();
+        assert!(e.contains("inner_angle") && e.contains("columns[2]"), "{e}");
+        let (raw, _) = recording_table(simulate(&sim(5, 2.0)).unwrap(), 4096).unwrap();
+        let e = run_stage(&factory(), "", &[raw]).unwrap_err();
+        assert!(e.contains("unit `pulse`"), "{e}");
+        let e = run_stage(
+            &factory(),
+            "columns = [\"gyro_x\"]",
+            std::slice::from_ref(&rec),
+        )
+        .unwrap_err();
+        assert!(e.contains("columns"), "{e}");
+        let e = run_stage(&factory(), "delay = \"guess\"", std::slice::from_ref(&rec)).unwrap_err();
+        assert!(e.contains("delay"), "{e}");
+        let e = run_stage(&factory(), "output = \"inner_angle\"", &[rec]).unwrap_err();
+        assert!(e.contains("already has a column"), "{e}");
+    }
+
+    /// Delay error and reported standard error over seeds of the 120 s spin-up record.
+    fn coverage(seeds: std::ops::Range<u64>) -> Vec<(f64, f64)> {
+        seeds
+            .map(|seed| {
+                let (rec, truth) = scaled(&sim(100 + seed, 120.0));
+                let (out, _) = run_stage(&factory(), "", &[rec]).unwrap();
+                let tau = value(&out[1], "delay_s").unwrap();
+                let se = value(&out[1], "delay_std_s").unwrap();
+                (tau - truth.delay_s, se)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_standard_error_covers_the_error_on_a_few_seeds() {
+        for (err, se) in coverage(0..3) {
+            assert!(err.abs() < 1e-5, "error {err}");
+            // Three draws: |z| < 3.5 fails by chance with probability ~1e-3.
+            assert!((err / se).abs() < 3.5, "error {err} se {se}");
+        }
+    }
+
+    #[test]
+    #[ignore = "coverage study over 20 simulated records (fast in release)"]
+    fn the_standard_error_matches_the_scatter_over_seeds() {
+        // Measured (debug, seeds 100..120): errors -1.9 .. +0.6 us, mean -0.57 us (the
+        // simulator's steep 120 s bias trend, a model error the fit does not absorb; -0.08 us
+        // with the trend off), reported SE 0.78 .. 0.83 us (iid SE 0.09 us), z rms 1.09.
+        let runs = coverage(0..20);
+        let n = runs.len() as f64;
+        let z_rms = (runs.iter().map(|(e, s)| (e / s).powi(2)).sum::<f64>() / n).sqrt();
+        let worst = runs.iter().map(|(e, _)| e.abs()).fold(0.0, f64::max);
+        eprintln!("z rms {z_rms}, worst error {worst}");
+        assert!(worst < 1e-5, "worst error {worst}");
+        // 20 seeds: the rms of 20 standard normals is 1 +- 0.16 (1 sigma).
+        assert!((0.6..1.6).contains(&z_rms), "z rms {z_rms}");
+    }
+}
