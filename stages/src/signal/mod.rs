@@ -6,6 +6,7 @@ pub mod revolution;
 pub mod revolution_rows;
 pub mod scale;
 pub mod spectrum;
+pub mod sync;
 
 #[cfg(test)]
 mod rotation_tests;
