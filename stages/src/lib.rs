@@ -23,6 +23,7 @@ pub fn register_all(registry: &mut Registry) -> Result<(), DuplicateStage> {
     registry.register(signal::scale::factory())?;
     registry.register(signal::average::factory())?;
     registry.register(signal::sync::factory())?;
+    registry.register(signal::detrend::factory())?;
     registry.register(noise::allan::factory())?;
     registry.register(noise::allan_fit::factory())?;
     Ok(())

@@ -5,5 +5,6 @@ pub mod allan;
 pub mod allan_fit;
 pub mod block_mean;
 pub mod delay;
+pub mod polynomial_trend;
 pub mod robust_ls;
 pub mod simulate;

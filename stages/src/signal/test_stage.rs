@@ -1,0 +1,38 @@
+//! Test helper: run one stage from its factory outside a pipeline.
+
+use arrow::datatypes::SchemaRef;
+use sagnac_engine::stage::CtxSinks;
+use sagnac_engine::{CreateCtx, ExecCtx, StageFactory, StageParams, Table, TypedFactory};
+
+/// Runs a stage from its factory on `inputs`; returns the outputs and the warnings.
+pub fn run_stage<P: serde::de::DeserializeOwned + 'static>(
+    factory: &TypedFactory<P>,
+    params: &str,
+    inputs: &[Table],
+) -> Result<(Vec<Table>, Vec<String>), String> {
+    let p = StageParams::from_table(params.parse().map_err(|e| format!("{e}"))?);
+    let stage = factory.create(&p, &CreateCtx::default()).map_err(|e| {
+        e.iter()
+            .map(|e| format!("{}: {}", e.path, e.message))
+            .collect::<Vec<_>>()
+            .join("; ")
+    })?;
+    let schemas: Vec<SchemaRef> = inputs.iter().map(|t| t.schema().clone()).collect();
+    let plan = stage.plan(&schemas).map_err(|e| {
+        let at = e.param().map(str::to_owned);
+        format!("{e} (at {at:?})")
+    })?;
+    let sinks = CtxSinks::default();
+    let ctx = ExecCtx::new("s", 4096, vec![None; plan.outputs.len()], &[], &sinks);
+    let out = stage.run(inputs, &ctx).map_err(|e| e.to_string())?;
+    for (t, s) in out.iter().zip(&plan.outputs) {
+        assert_eq!(
+            t.schema().fields(),
+            s.fields(),
+            "output schema differs from the plan"
+        );
+    }
+    let mut warnings = plan.warnings;
+    warnings.extend(sinks.warnings());
+    Ok((out, warnings))
+}
