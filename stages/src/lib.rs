@@ -26,6 +26,7 @@ pub fn register_all(registry: &mut Registry) -> Result<(), DuplicateStage> {
     registry.register(signal::spectrum::factory())?;
     registry.register(signal::harmonic_fit::factory())?;
     registry.register(signal::sync::factory())?;
+    registry.register(signal::detrend::factory())?;
     registry.register(noise::allan::factory())?;
     registry.register(noise::allan_fit::factory())?;
     Ok(())

@@ -7,6 +7,7 @@ pub mod angle;
 pub mod block_mean;
 pub mod delay;
 pub mod harmonic_fit;
+pub mod polynomial_trend;
 pub mod revolution;
 pub mod robust_ls;
 pub mod simulate;

@@ -1,6 +1,7 @@
 //! Per-sample and block signal processing.
 
 pub mod average;
+pub mod detrend;
 pub mod harmonic_fit;
 pub mod revolution;
 pub mod revolution_rows;
@@ -10,3 +11,5 @@ pub mod sync;
 
 #[cfg(test)]
 mod rotation_tests;
+#[cfg(test)]
+pub(crate) mod test_stage;

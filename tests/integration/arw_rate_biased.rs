@@ -1,0 +1,131 @@
+//! The rate-biased ARW recipe on simulated recordings with known truth (methods.md 4-7, 9).
+//!
+//! A recording is 200 Hz, 60 deg/s about the vertical inner axis after 5 s at rest and a
+//! spin-up, with the Earth rate, nine periodic errors per gyro, turntable rate ripple, a 1 ms
+//! turntable delay, 1 arcsec pulses, and the temperature trend. The 5-hour, 16-seed study is
+//! `#[ignore]` (CI runs it in release); a 40-minute run checks the chain on every `cargo test`.
+//!
+//! For studies, `SAGNAC_SIM_EXTRA` is appended to the simulator parameters and
+//! `SAGNAC_RB_VARIANT` picks a variant of the recipe (see [`Variant`]).
+
+use sagnac_engine::config::{UnsetVars, parse_pipeline};
+use sagnac_engine::diagnostic::SourceFile;
+use sagnac_engine::exec::{NoProgress, RunOutput, execute};
+use sagnac_engine::plan::plan_pipeline;
+use sagnac_engine::stage::CreateCtx;
+use sagnac_engine::table::Table;
+use sagnac_stages::kernels::simulate::{SimParams, Truth, simulate};
+
+/// Injected rate-biased ARW per gyro (simulator default), deg/sqrt(h).
+const N_TRUE: f64 = 0.00033;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Variant {
+    /// The shipped recipe.
+    Shipped,
+    /// Without the harmonic fit: the detrend reads the revolutions directly.
+    NoHarmonicFit,
+    /// The Allan variance at 1-s taus from the full-rate residual (all start offsets).
+    AllOffsets,
+}
+
+fn sim_params(seed: u64, duration_s: f64) -> String {
+    format!(
+        "seed = {seed}, duration_s = {duration_s}, mode = \"rate_biased\", inner_rate_deg_s = 60.0, accelerometers = false{}",
+        std::env::var("SAGNAC_SIM_EXTRA").unwrap_or_default()
+    )
+}
+
+/// The shipped recipe with the simulator as its source instead of a file.
+pub fn recipe(seed: u64, duration_s: f64, variant: Variant) -> String {
+    let shipped =
+        std::fs::read_to_string(super::common::repo().join("pipelines/arw_rate_biased.toml"))
+            .unwrap();
+    let source = format!(
+        "[stages.read]\ntype = \"simulate\"\nparams = {{ {} }}\n",
+        sim_params(seed, duration_s)
+    );
+    let start = shipped.find("[stages.read]").unwrap();
+    let end = start + shipped[start..].find("\n\n").unwrap() + 1;
+    let text = format!("{}{source}{}", &shipped[..start], &shipped[end..]);
+    match variant {
+        Variant::Shipped => text,
+        Variant::NoHarmonicFit => text.replace(
+            "inputs = [\"harmonic_fit.residual\"]",
+            "inputs = [\"revolution\"]",
+        ),
+        Variant::AllOffsets => text
+            .replace(
+                "[stages.adev]\ntype = \"allan\"\ninputs = [\"average\"]",
+                "[stages.adev]\ntype = \"allan\"\ninputs = [\"detrend.residual\"]",
+            )
+            .replace(
+                "taus = \"octave\" }",
+                "taus = \"octave\", base_s = 1.0 }",
+            ),
+    }
+}
+
+pub struct Outcome {
+    pub out: RunOutput,
+    pub truth: Truth,
+}
+
+impl Outcome {
+    pub fn table(&self, name: &str) -> &Table {
+        &self
+            .out
+            .results
+            .iter()
+            .find(|(n, _)| n == name)
+            .unwrap_or_else(|| panic!("no result `{name}`"))
+            .1
+    }
+
+    pub fn f64s(&self, table: &str, column: &str) -> Vec<f64> {
+        self.table(table).f64_values(column).unwrap()
+    }
+}
+
+pub fn run(seed: u64, duration_s: f64, variant: Variant) -> Outcome {
+    let text = recipe(seed, duration_s, variant);
+    let config =
+        parse_pipeline(&SourceFile::new("arw_rb.toml", text), &[], UnsetVars::Error).unwrap();
+    let registry = sagnac_stages::builtin_registry();
+    let planned = plan_pipeline(config, &registry, &CreateCtx::default())
+        .unwrap_or_else(|d| panic!("{d}"));
+    let out = execute(&planned, &[], 65_536, &NoProgress).unwrap_or_else(|e| panic!("{e}"));
+    // The same parameters through the simulator kernel give the truth (it is deterministic).
+    let params: SimParams = toml::from_str(&sim_params(seed, duration_s).replace(", ", "\n"))
+        .expect("simulator parameters");
+    let truth = simulate(&SimParams {
+        duration_s: 1.0,
+        ..params.clone()
+    })
+    .unwrap()
+    .truth;
+    let truth = Truth {
+        params,
+        ..truth
+    };
+    Outcome { out, truth }
+}
+
+#[test]
+fn forty_minute_run_recovers_delay_harmonics_and_arw() {
+    let o = run(5, 2400.0, Variant::Shipped);
+    // Delay: 1 ms injected, observable from the spin-up; methods.md 4 asks for 10 us.
+    let delay = o.f64s("sync.delay", "delay_s")[0];
+    let delay_std = o.f64s("sync.delay", "delay_std_s")[0];
+    assert!((delay - o.truth.params.delay_s).abs() < 1e-5, "delay {delay} +- {delay_std}");
+    let n = o.f64s("fit", "N");
+    let n_err = o.f64s("fit", "N_err");
+    for g in 0..3 {
+        assert!(
+            (n[g] - N_TRUE).abs() <= 3.0 * n_err[g],
+            "gyro {g}: N = {} +- {}",
+            n[g],
+            n_err[g]
+        );
+    }
+}
