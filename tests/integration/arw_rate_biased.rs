@@ -59,10 +59,7 @@ pub fn recipe(seed: u64, duration_s: f64, variant: Variant) -> String {
                 "[stages.adev]\ntype = \"allan\"\ninputs = [\"average\"]",
                 "[stages.adev]\ntype = \"allan\"\ninputs = [\"detrend.residual\"]",
             )
-            .replace(
-                "taus = \"octave\" }",
-                "taus = \"octave\", base_s = 1.0 }",
-            ),
+            .replace("taus = \"octave\" }", "taus = \"octave\", base_s = 1.0 }"),
     }
 }
 
@@ -92,8 +89,8 @@ pub fn run(seed: u64, duration_s: f64, variant: Variant) -> Outcome {
     let config =
         parse_pipeline(&SourceFile::new("arw_rb.toml", text), &[], UnsetVars::Error).unwrap();
     let registry = sagnac_stages::builtin_registry();
-    let planned = plan_pipeline(config, &registry, &CreateCtx::default())
-        .unwrap_or_else(|d| panic!("{d}"));
+    let planned =
+        plan_pipeline(config, &registry, &CreateCtx::default()).unwrap_or_else(|d| panic!("{d}"));
     let out = execute(&planned, &[], 65_536, &NoProgress).unwrap_or_else(|e| panic!("{e}"));
     // The same parameters through the simulator kernel give the truth (it is deterministic).
     let params: SimParams = toml::from_str(&sim_params(seed, duration_s).replace(", ", "\n"))
@@ -104,10 +101,7 @@ pub fn run(seed: u64, duration_s: f64, variant: Variant) -> Outcome {
     })
     .unwrap()
     .truth;
-    let truth = Truth {
-        params,
-        ..truth
-    };
+    let truth = Truth { params, ..truth };
     Outcome { out, truth }
 }
 
@@ -117,7 +111,10 @@ fn forty_minute_run_recovers_delay_harmonics_and_arw() {
     // Delay: 1 ms injected, observable from the spin-up; methods.md 4 asks for 10 us.
     let delay = o.f64s("sync.delay", "delay_s")[0];
     let delay_std = o.f64s("sync.delay", "delay_std_s")[0];
-    assert!((delay - o.truth.params.delay_s).abs() < 1e-5, "delay {delay} +- {delay_std}");
+    assert!(
+        (delay - o.truth.params.delay_s).abs() < 1e-5,
+        "delay {delay} +- {delay_std}"
+    );
     let n = o.f64s("fit", "N");
     let n_err = o.f64s("fit", "N_err");
     for g in 0..3 {
@@ -128,4 +125,79 @@ fn forty_minute_run_recovers_delay_harmonics_and_arw() {
             n_err[g]
         );
     }
+}
+
+/// Mean, standard error of the mean and scatter of `v`.
+fn stats(v: &[f64]) -> (f64, f64, f64) {
+    let k = v.len() as f64;
+    let mean = v.iter().sum::<f64>() / k;
+    let sd = (v.iter().map(|e| (e - mean).powi(2)).sum::<f64>() / (k - 1.0)).sqrt();
+    (mean, sd / k.sqrt(), sd)
+}
+
+#[test]
+#[ignore = "16 five-hour recordings, three recipe variants: run in release (`cargo test --release -- --ignored`)"]
+fn five_hour_runs_over_sixteen_seeds_are_unbiased_and_covered() {
+    let mut errors = Vec::new();
+    let mut sigmas = Vec::new();
+    let mut outside = Vec::new();
+    let mut delay_errors = Vec::new();
+    let mut bare = Vec::new();
+    let mut offsets = Vec::new();
+    for seed in 1..=16 {
+        let o = run(seed, 18_000.0, Variant::Shipped);
+        let delay = o.f64s("sync.delay", "delay_s")[0];
+        delay_errors.push(delay - o.truth.params.delay_s);
+        let (n, n_err) = (o.f64s("fit", "N"), o.f64s("fit", "N_err"));
+        for g in 0..3 {
+            let e = n[g] - N_TRUE;
+            if e.abs() > 3.0 * n_err[g] {
+                outside.push((seed, g, n[g], n_err[g]));
+            }
+            errors.push(e);
+            sigmas.push(n_err[g]);
+        }
+        drop(o);
+        let o = run(seed, 18_000.0, Variant::NoHarmonicFit);
+        bare.extend(o.f64s("fit", "N").iter().map(|n| n - N_TRUE));
+        drop(o);
+        let o = run(seed, 18_000.0, Variant::AllOffsets);
+        offsets.extend(o.f64s("fit", "N").iter().map(|n| n - N_TRUE));
+    }
+    let (mean, se, sd) = stats(&errors);
+    let mean_sigma = sigmas.iter().sum::<f64>() / sigmas.len() as f64;
+    let (bare_mean, _, bare_sd) = stats(&bare);
+    let (off_mean, off_se, off_sd) = stats(&offsets);
+    let worst_delay = delay_errors.iter().fold(0.0_f64, |a, d| a.max(d.abs()));
+    eprintln!(
+        "rate-biased 5 h, {} runs: mean error {:+.2} % (SE {:.2} %), scatter {:.2} %, mean reported sigma {:.2} %, outside 3 sigma {}; \
+         without harmonic fit {:+.1} % (scatter {:.1} %); all start offsets {:+.2} % (SE {:.2} %, scatter {:.2} %); worst delay error {:.2} us",
+        errors.len(),
+        100.0 * mean / N_TRUE,
+        100.0 * se / N_TRUE,
+        100.0 * sd / N_TRUE,
+        100.0 * mean_sigma / N_TRUE,
+        outside.len(),
+        100.0 * bare_mean / N_TRUE,
+        100.0 * bare_sd / N_TRUE,
+        100.0 * off_mean / N_TRUE,
+        100.0 * off_se / N_TRUE,
+        100.0 * off_sd / N_TRUE,
+        1e6 * worst_delay,
+    );
+    assert!(
+        mean.abs() <= 2.0 * se + 0.01 * N_TRUE,
+        "bias {mean} (SE {se})"
+    );
+    assert!(
+        outside.is_empty(),
+        "runs outside their 3 sigma: {outside:?}"
+    );
+    assert!(worst_delay < 1e-5, "delay error {worst_delay} s");
+    // The method matters: without the harmonic fit the rotation lines reach the Allan
+    // variance and N is off by many of its standard deviations.
+    assert!(
+        bare_mean.abs() > 5.0 * sd,
+        "without harmonic fit: {bare_mean} vs scatter {sd}"
+    );
 }

@@ -38,6 +38,12 @@ pub struct RevolutionParams {
     pub tolerance_deg: f64,
     #[serde(default)]
     pub incomplete: Incomplete,
+    #[serde(default = "default_rate_tolerance")]
+    pub rate_tolerance: f64,
+}
+
+fn default_rate_tolerance() -> f64 {
+    0.01
 }
 
 fn default_angle() -> String {
@@ -65,6 +71,7 @@ pub fn factory() -> TypedFactory<RevolutionParams> {
             ParamDoc::optional("time", "string", "\"time\"", "time column"),
             ParamDoc::optional("tolerance_deg", "float", "0.01", "backward step tolerated inside a revolution (encoder noise); a larger one is a turn back and makes the revolution incomplete").unit("deg"),
             ParamDoc::optional("incomplete", "\"drop\" | \"keep\"", "\"drop\"", "rows in no complete revolution: left out, or kept with a null `revolution`"),
+            ParamDoc::optional("rate_tolerance", "float", "0.01", "a whole revolution whose mean rate differs from the median revolution rate (absolute) by more than this fraction is unsteady (spin-up, slow-down) and treated like an incomplete one: the gyro outputs carry the table rate, so such a turn would be a step in every later stage; a large value keeps them"),
         ],
         inputs: vec![PortDoc::new("in", "a record with a time and a table-angle column")],
         optional_inputs: 0,
@@ -75,6 +82,12 @@ pub fn factory() -> TypedFactory<RevolutionParams> {
         example: "[stages.revolution]\ntype = \"revolution\"\ninputs = [\"sync\"]\nparams = { angle = \"table_angle\" }\n".into(),
     };
     TypedFactory::new(doc, |p: RevolutionParams, _ctx: &CreateCtx| {
+        if !(p.rate_tolerance.is_finite() && p.rate_tolerance > 0.0) {
+            return Err(vec![ParamError::new(
+                "rate_tolerance",
+                "must be a positive fraction (e.g. 0.01)",
+            )]);
+        }
         if !(p.tolerance_deg.is_finite() && p.tolerance_deg >= 0.0) {
             return Err(vec![ParamError::new(
                 "tolerance_deg",
@@ -180,7 +193,8 @@ impl Stage for RevolutionStage {
         }
         let mut theta = Vec::new();
         unwrap(&radians, std::f64::consts::TAU, &mut theta);
-        let cut = cut_revolutions(&theta, &time, self.params.tolerance_deg.to_radians());
+        let mut cut = cut_revolutions(&theta, &time, self.params.tolerance_deg.to_radians());
+        let unsteady = drop_unsteady(&mut cut, self.params.rate_tolerance);
         if cut.revolutions.is_empty() {
             return Err(StageError::data(format!(
                 "no complete revolution in {} rows: the table angle `{}` never turns a whole revolution between two crossings of zero",
@@ -189,6 +203,12 @@ impl Stage for RevolutionStage {
             )));
         }
         report(&cut, ctx, &self.params);
+        if unsteady > 0 {
+            ctx.warn(format!(
+                "{unsteady} whole revolutions were more than {} % off the median rate (spin-up, slow-down) and were treated as incomplete",
+                100.0 * self.params.rate_tolerance
+            ));
+        }
         let fs = sample_rate(input.schema());
         let main = self.main_table(input, &cut, &theta, ctx.batch_rows)?;
         let segments = segments_table(&cut, &time, fs, ctx.batch_rows)?;
@@ -268,6 +288,37 @@ impl RevolutionStage {
         }
         Ok(Table::new(schema, batches)?)
     }
+}
+
+/// Moves revolutions whose rate is off the median by more than `tolerance` (relative) to the
+/// incomplete rows; returns how many.
+fn drop_unsteady(cut: &mut RevolutionCut, tolerance: f64) -> usize {
+    let mut periods: Vec<f64> = cut.revolutions.iter().map(Revolution::duration).collect();
+    if periods.is_empty() {
+        return 0;
+    }
+    let typical = crate::kernels::spectrum::median(&mut periods);
+    let before = cut.revolutions.len();
+    let mut kept = Vec::with_capacity(before);
+    let mut previous_dropped_end: Option<usize> = None;
+    for r in cut.revolutions.drain(..) {
+        if (typical / r.duration() - 1.0).abs() <= tolerance {
+            kept.push(r);
+        } else {
+            cut.incomplete_rows += r.rows();
+            // A run of incomplete rows grows unless this turn touches one already counted.
+            let touches = previous_dropped_end == Some(r.start_row)
+                || kept
+                    .last()
+                    .is_none_or(|k: &Revolution| k.end_row != r.start_row);
+            if !touches {
+                cut.incomplete_runs += 1;
+            }
+            previous_dropped_end = Some(r.end_row);
+        }
+    }
+    cut.revolutions = kept;
+    before - cut.revolutions.len()
 }
 
 fn merge_adjacent(ranges: &[(usize, usize)]) -> Vec<(usize, usize)> {
