@@ -446,7 +446,6 @@ mod tests {
     fn base_s_gives_the_one_second_taus_from_every_start_offset() {
         use rand::SeedableRng;
         use rand_distr::{Distribution, StandardNormal};
-        let fs = 200.0;
         let n = 200 * 4000;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
         let rate: Vec<f64> = (0..n)
