@@ -1,7 +1,8 @@
 //! # sagnac-stages
 //!
 //! Every built-in stage of sagnac: reading and writing recordings, the simulator, unit scaling,
-//! block averaging, the overlapping Allan deviation and the 5-term Allan fit. The numeric
+//! block averaging, turntable delay estimation, polynomial detrending, the overlapping Allan
+//! deviation, the 5-term Allan fit and comparisons of results. The numeric
 //! work lives in [`kernels`] as plain slice functions; the stage modules adapt them to Arrow
 //! tables and typed parameters.
 
@@ -9,6 +10,7 @@ pub mod columns;
 pub mod io;
 pub mod kernels;
 pub mod noise;
+pub mod report;
 pub mod signal;
 pub mod units;
 
@@ -26,6 +28,7 @@ pub fn register_all(registry: &mut Registry) -> Result<(), DuplicateStage> {
     registry.register(signal::detrend::factory())?;
     registry.register(noise::allan::factory())?;
     registry.register(noise::allan_fit::factory())?;
+    registry.register(report::compare::factory())?;
     Ok(())
 }
 

@@ -1,0 +1,3 @@
+//! Stages that report on results: comparisons between runs.
+
+pub mod compare;
