@@ -3,7 +3,7 @@
 
 use std::collections::BTreeSet;
 use std::panic::{AssertUnwindSafe, catch_unwind};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
 use arrow::array::RecordBatch;
@@ -62,15 +62,29 @@ pub struct NoProgress;
 impl Progress for NoProgress {}
 
 /// Runs every stage. `protected` are the run's input files, which no stage may write.
+/// Stages cannot write result files (plots) in such a run; see [`execute_into`].
 pub fn execute(
     p: &PlannedPipeline,
     protected: &[PathBuf],
     batch_rows: usize,
     progress: &dyn Progress,
 ) -> Result<RunOutput, RunError> {
+    execute_into(p, protected, batch_rows, None, progress)
+}
+
+/// [`execute`] with the run's result directory, where stages may write result files
+/// ([`ExecCtx::result_file`]).
+pub fn execute_into(
+    p: &PlannedPipeline,
+    protected: &[PathBuf],
+    batch_rows: usize,
+    result_dir: Option<&Path>,
+    progress: &dyn Progress,
+) -> Result<RunOutput, RunError> {
     let n = p.stages.len();
     let warnings = Mutex::new(p.warnings.clone());
     let staged = Mutex::new(Vec::new());
+    let result_files = Mutex::new(BTreeSet::new());
     let outputs: Vec<Mutex<Option<Vec<Table>>>> = (0..n).map(|_| Mutex::new(None)).collect();
     let mut remaining: Vec<usize> = (0..n)
         .map(|i| {
@@ -113,6 +127,8 @@ pub fn execute(
                         protected,
                         warnings: &warnings,
                         staged: &staged,
+                        result_dir,
+                        result_files: &result_files,
                     };
                     progress.stage_started(&st.id);
                     let start = std::time::Instant::now();

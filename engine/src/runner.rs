@@ -10,7 +10,7 @@ use serde_json::{Map, Value, json};
 
 use crate::config::{PipelineConfig, UnsetVars, load_pipeline};
 use crate::diagnostic::Diagnostics;
-use crate::exec::{Progress, RunOutput, execute};
+use crate::exec::{Progress, RunOutput, execute_into};
 use crate::output::{StagingDir, write_json, write_results};
 use crate::plan::{PlannedPipeline, plan_pipeline};
 use crate::registry::Registry;
@@ -242,10 +242,11 @@ fn run_planned(
     dir: &Path,
     progress: &dyn Progress,
 ) -> Result<(RunOutput, Map<String, Value>), String> {
-    let mut output = execute(
+    let mut output = execute_into(
         planned,
         inputs,
         planned.config.settings.batch_rows,
+        Some(dir),
         progress,
     )
     .map_err(|e| e.to_string())?;

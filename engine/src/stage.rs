@@ -84,13 +84,19 @@ pub struct ExecCtx<'a> {
     pub protected: &'a [PathBuf],
     pub(crate) warnings: &'a Mutex<Vec<String>>,
     pub(crate) staged: &'a Mutex<Vec<(PathBuf, PathBuf)>>,
+    /// The run's result directory (a staging directory renamed into place when the run
+    /// succeeds); `None` outside a pipeline run.
+    pub(crate) result_dir: Option<&'a Path>,
+    /// Names handed out by [`ExecCtx::result_file`] in this run, to refuse duplicates.
+    pub(crate) result_files: &'a Mutex<BTreeSet<String>>,
 }
 
-/// Where the warnings and staged files of an [`ExecCtx`] are collected.
+/// Where the warnings, staged files and result-file names of an [`ExecCtx`] are collected.
 #[derive(Debug, Default)]
 pub struct CtxSinks {
     warnings: Mutex<Vec<String>>,
     staged: Mutex<Vec<(PathBuf, PathBuf)>>,
+    result_files: Mutex<BTreeSet<String>>,
 }
 
 impl CtxSinks {
@@ -121,7 +127,16 @@ impl<'a> ExecCtx<'a> {
             protected,
             warnings: &sinks.warnings,
             staged: &sinks.staged,
+            result_dir: None,
+            result_files: &sinks.result_files,
         }
+    }
+
+    /// The same context with a result directory, so [`ExecCtx::result_file`] works.
+    #[must_use]
+    pub fn with_result_dir(mut self, dir: &'a Path) -> Self {
+        self.result_dir = Some(dir);
+        self
     }
 }
 
@@ -163,6 +178,50 @@ impl ExecCtx<'_> {
             .expect("staged lock")
             .push((tmp.clone(), target.to_path_buf()));
         Ok(tmp)
+    }
+}
+
+impl ExecCtx<'_> {
+    /// The path of a file named `name` in the run's result directory (created if needed), for a
+    /// stage that writes a result that is not a table (a plot). The directory is renamed into
+    /// place only when the whole run succeeds, so a failed run leaves no partial file.
+    ///
+    /// Refuses names that are not a plain file name, that could be taken for the engine's own
+    /// files (`summary.json`, `*.parquet`, hidden names), and names already handed out in
+    /// this run.
+    pub fn result_file(&self, name: &str) -> Result<PathBuf, StageError> {
+        let Some(dir) = self.result_dir else {
+            return Err(StageError::data(format!(
+                "cannot write result file `{name}`: stage `{}` runs without a result directory (only a pipeline run has one)",
+                self.stage_id
+            )));
+        };
+        let plain = !name.is_empty()
+            && !name.starts_with('.')
+            && !name.contains(['/', '\\', '\0'])
+            && Path::new(name).file_name() == Some(std::ffi::OsStr::new(name));
+        if !plain {
+            return Err(StageError::data(format!(
+                "result file name `{name}` must be a plain file name (no path separators, not hidden, not `..`)"
+            )));
+        }
+        if name == "summary.json" || name.ends_with(".parquet") {
+            return Err(StageError::data(format!(
+                "result file name `{name}` is reserved for result tables and summary.json"
+            )));
+        }
+        if !self
+            .result_files
+            .lock()
+            .expect("result files lock")
+            .insert(name.to_owned())
+        {
+            return Err(StageError::data(format!(
+                "result file `{name}` is written twice in this run; give the stages different file names"
+            )));
+        }
+        std::fs::create_dir_all(dir).map_err(|e| StageError::io(dir.display(), e))?;
+        Ok(dir.join(name))
     }
 }
 
@@ -222,5 +281,48 @@ mod tests {
             sinks.staged(),
             vec![(tmp, dir.path().join("sub/out.parquet"))]
         );
+    }
+
+    #[test]
+    fn result_files_are_plain_unique_names_in_the_result_dir() {
+        let dir = tempfile::tempdir().unwrap();
+        let results = dir.path().join("results");
+        let sinks = CtxSinks::default();
+        let ctx = ExecCtx::new("plot", 16, vec![], &[], &sinks).with_result_dir(&results);
+        assert_eq!(
+            ctx.result_file("adev.svg").unwrap(),
+            results.join("adev.svg")
+        );
+        assert!(
+            results.is_dir(),
+            "the result directory is created on demand"
+        );
+        let twice = ctx.result_file("adev.svg").unwrap_err().to_string();
+        assert!(twice.contains("written twice"), "{twice}");
+        for bad in [
+            "",
+            "..",
+            ".",
+            "../x.svg",
+            "sub/x.svg",
+            "a\\b.svg",
+            ".hidden.svg",
+        ] {
+            let e = ctx.result_file(bad).unwrap_err().to_string();
+            assert!(e.contains("plain file name"), "{bad}: {e}");
+        }
+        for reserved in ["summary.json", "adev.parquet"] {
+            let e = ctx.result_file(reserved).unwrap_err().to_string();
+            assert!(e.contains("reserved"), "{reserved}: {e}");
+        }
+    }
+
+    #[test]
+    fn result_files_need_a_pipeline_run() {
+        let sinks = CtxSinks::default();
+        let ctx = ExecCtx::new("plot", 16, vec![], &[], &sinks);
+        let e = ctx.result_file("adev.svg").unwrap_err().to_string();
+        assert!(e.contains("without a result directory"), "{e}");
+        assert!(e.contains("`plot`"), "{e}");
     }
 }
