@@ -9,6 +9,7 @@ pub mod columns;
 pub mod io;
 pub mod kernels;
 pub mod noise;
+pub mod report;
 pub mod signal;
 pub mod units;
 
@@ -24,6 +25,7 @@ pub fn register_all(registry: &mut Registry) -> Result<(), DuplicateStage> {
     registry.register(signal::average::factory())?;
     registry.register(noise::allan::factory())?;
     registry.register(noise::allan_fit::factory())?;
+    registry.register(report::plot::factory())?;
     Ok(())
 }
 
