@@ -32,6 +32,7 @@ pub fn register_all(registry: &mut Registry) -> Result<(), DuplicateStage> {
     registry.register(noise::allan::factory())?;
     registry.register(noise::allan_fit::factory())?;
     registry.register(report::compare::factory())?;
+    registry.register(report::plot::factory())?;
     Ok(())
 }
 
