@@ -330,10 +330,82 @@ pub fn frozen_quantisation_variance(
     (sigma2 * extra.max(0.0), sigma2.sqrt())
 }
 
-/// Estimates the delay: a first fit with the smoothed rate `smooth_rate` as regressor (gap
-/// corrected), then two refits with the exact [`secant_regressor`] at the current estimate.
-/// The standard error is the sandwich one plus [`frozen_quantisation_variance`] (rows frozen
-/// within `quantum_deg`, the quantum of the angle comparison, e.g. the pulse weight).
+/// Running-mean high-pass: `out_k = v_k - mean(v[k-half ..= k+half])`, the window truncated
+/// at the ends. The window sums are kept relative to a reference value that is renewed every
+/// few thousand rows, so accumulated angles of 1e6 deg lose no precision.
+pub fn highpass(v: &[f64], half: usize, out: &mut Vec<f64>) {
+    const RESET: usize = 4096;
+    let n = v.len();
+    out.clear();
+    out.reserve(n);
+    let (mut lo, mut hi) = (0usize, 0usize); // current window [lo, hi)
+    let mut reference = 0.0;
+    let mut sum = 0.0;
+    for k in 0..n {
+        let (want_lo, want_hi) = (k.saturating_sub(half), (k + half + 1).min(n));
+        if k % RESET == 0 {
+            reference = v[k];
+            lo = want_lo;
+            hi = want_hi;
+            sum = v[lo..hi].iter().map(|x| x - reference).sum();
+        } else {
+            while hi < want_hi {
+                sum += v[hi] - reference;
+                hi += 1;
+            }
+            while lo < want_lo {
+                sum -= v[lo] - reference;
+                lo += 1;
+            }
+        }
+        let mean = reference + sum / (hi - lo) as f64;
+        out.push(v[k] - mean);
+    }
+}
+
+/// The transpose of [`highpass`] applied to `a`: `out_j = a_j - sum_{k: j in window(k)} a_k /
+/// len_k`. It maps an estimator's weights on filtered rows to its weights on the raw rows.
+pub fn highpass_transpose(a: &[f64], half: usize, out: &mut Vec<f64>) {
+    let n = a.len();
+    let scaled: Vec<f64> = (0..n)
+        .map(|k| {
+            let len = (k + half + 1).min(n) - k.saturating_sub(half);
+            a[k] / len as f64
+        })
+        .collect();
+    // j is in window(k) exactly when k is in [j - half, j + half]: the same moving sum.
+    let mut prefix = Vec::with_capacity(n + 1);
+    prefix.push(0.0);
+    let mut acc = 0.0;
+    for x in &scaled {
+        acc += x;
+        prefix.push(acc);
+    }
+    out.clear();
+    out.extend((0..n).map(|j| {
+        let (lo, hi) = (j.saturating_sub(half), (j + half + 1).min(n));
+        a[j] - (prefix[hi] - prefix[lo])
+    }));
+}
+
+/// Estimates the delay.
+///
+/// Over a long record the angle difference wanders by arcseconds (bias instability, rate
+/// random walk, the temperature trend integrate to angle), far more than the delay step a
+/// spin-up shows, and a global straight line cannot follow it: on a simulated 1 h record the
+/// global fit was off by 47 us. So the fit is made on high-passed series: `d` and every
+/// regressor minus its running mean over `+-highpass_rows` (a linear filter applied to both
+/// sides keeps the model linear and exact; `c` drops out). The information on `tau` is local
+/// (where the rate changes) and survives the filter; drift slower than the window does not.
+/// `highpass_rows = 0` fits the unfiltered model.
+///
+/// Steps: a first fit with the smoothed rate `smooth_rate` as regressor (gap corrected), then
+/// two refits with the exact [`secant_regressor`] at the current estimate. The standard error
+/// is the sandwich one (Bartlett reach at least the filter's span) plus
+/// [`frozen_quantisation_variance`] (rows frozen within `quantum_deg`, the quantum of the
+/// angle comparison, e.g. the pulse weight). `c, kappa, b` and the residuals are then those of
+/// a global fit with the delay fixed at the estimate ([`fixed_delay`]). Returns the fit and
+/// the quantisation noise `sigma_q` (deg).
 // The slices are the columns of one record; a struct for them would only rename them.
 #[allow(clippy::too_many_arguments)]
 pub fn estimate_delay(
@@ -344,29 +416,73 @@ pub fn estimate_delay(
     local_rate: &[f64],
     dt: f64,
     quantum_deg: f64,
+    highpass_rows: usize,
     opts: &RobustOptions,
 ) -> Result<(DelayFit, f64), FitError> {
+    let n = d.len();
+    let h = highpass_rows;
+    let filter = |v: &[f64]| {
+        let mut out = Vec::new();
+        if h == 0 {
+            out.extend_from_slice(v);
+        } else {
+            highpass(v, h, &mut out);
+        }
+        out
+    };
+    let theta: Vec<f64> = table.iter().map(|a| a - table[0]).collect();
+    let t: Vec<f64> = time.iter().map(|x| x - time[0]).collect();
+    let (d_f, theta_f, t_f) = (filter(d), filter(&theta), filter(&t));
+    let mut opts = *opts;
+    let reach = (2 * h).div_ceil(opts.block_rows.max(1));
+    opts.lags = opts.lags.max(reach);
+    // Filtered design: theta, t, regressor (+ the constant without filtering).
+    let p = if h == 0 { 4 } else { 3 };
+    let row = |x_f: &[f64], k: usize, out: &mut [f64]| {
+        if h == 0 {
+            out[0] = 1.0;
+            out[1] = theta[k];
+            out[2] = t[k];
+            out[3] = x_f[k];
+        } else {
+            out[0] = theta_f[k];
+            out[1] = t_f[k];
+            out[2] = x_f[k];
+        }
+    };
     let mut x = Vec::new();
     delay_regressor(time, smooth_rate, dt, &mut x);
-    let mut fit = fit_delay(time, d, table, &x, None, opts)?;
+    let mut x_f = filter(&x);
+    let mut fit = robust_fit(&d_f, p, |k, o| row(&x_f, k, o), &opts)?;
     for _ in 0..2 {
-        secant_regressor(time, table, local_rate, fit.delay_s, dt, &mut x);
-        fit = fit_delay(time, d, table, &x, None, opts)?;
+        secant_regressor(time, table, local_rate, fit.coef[p - 1], dt, &mut x);
+        x_f = filter(&x);
+        fit = robust_fit(&d_f, p, |k, o| row(&x_f, k, o), &opts)?;
     }
-    let (t0, th0) = (time[0], table[0]);
-    let b = &fit.fit.bread[DELAY * 4..DELAY * 4 + 4];
-    let influence: Vec<f64> = (0..d.len())
+    let tau = fit.coef[p - 1];
+    // Influence of each raw row on tau, for the frozen-quantisation term.
+    let b = &fit.bread[(p - 1) * p..p * p];
+    let mut xk = vec![0.0; p];
+    let influence_f: Vec<f64> = (0..n)
         .map(|k| {
-            let xk = [1.0, table[k] - th0, time[k] - t0, x[k]];
-            fit.fit.weights[k] * xk.iter().zip(b).map(|(u, v)| u * v).sum::<f64>()
+            row(&x_f, k, &mut xk);
+            fit.weights[k] * xk.iter().zip(b).map(|(u, v)| u * v).sum::<f64>()
         })
         .collect();
+    let mut influence = Vec::new();
+    if h == 0 {
+        influence = influence_f;
+    } else {
+        highpass_transpose(&influence_f, h, &mut influence);
+    }
     let block = (1.0 / dt).round() as usize;
     let (extra, sigma_q) =
-        frozen_quantisation_variance(table, &fit.fit, &influence, quantum_deg, block);
-    let se = fit.delay_std_s.unwrap_or(0.0);
-    fit.delay_std_s = Some((se * se + extra).sqrt());
-    Ok((fit, sigma_q))
+        frozen_quantisation_variance(table, &fit, &influence, quantum_deg, block);
+    let se = fit.std_err(p - 1);
+    let mut global = fixed_delay(time, d, table, local_rate, dt, tau, &opts)?;
+    global.delay_std_s = Some((se * se + extra).sqrt());
+    global.delay_std_iid_s = Some(fit.std_err_iid(p - 1));
+    Ok((global, sigma_q))
 }
 
 /// Fits `c, kappa, b` with the delay fixed at `tau` (the exact secant regressor).
@@ -604,6 +720,7 @@ mod tests {
             &local,
             0.005,
             1e-5,
+            0,
             &delay_fit_options(200.0),
         )
         .unwrap();
@@ -704,5 +821,74 @@ mod tests {
         let got = rate_noise(&rate, 20);
         // 40000 rows: the MAD's sampling error is ~1 % (neighbouring differences overlap).
         assert!((got / want - 1.0).abs() < 0.05, "{got} vs {want}");
+    }
+
+    #[test]
+    fn highpass_and_its_transpose_match_the_explicit_matrix() {
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        // Large offset: the filter must not lose the small variations.
+        let v: Vec<f64> = (0..9000)
+            .map(|k| 1e6 + 0.3 * f64::from(k) + 1e-6 * rng.random::<f64>())
+            .collect();
+        let half = 7;
+        let n = v.len();
+        let window = |k: usize| (k.saturating_sub(half), (k + half + 1).min(n));
+        let mut got = Vec::new();
+        highpass(&v, half, &mut got);
+        for k in (0..n).step_by(37).chain([n - 1]) {
+            let (lo, hi) = window(k);
+            let mean = v[lo..hi].iter().map(|x| x - v[k]).sum::<f64>() / (hi - lo) as f64;
+            assert!((got[k] + mean).abs() < 1e-9, "{k}: {} vs {}", got[k], -mean);
+        }
+        // Transpose: <F^T a, y> = <a, F y> for random a, y.
+        let a: Vec<f64> = (0..n).map(|_| rng.random::<f64>() - 0.5).collect();
+        let y: Vec<f64> = (0..n).map(|_| rng.random::<f64>() - 0.5).collect();
+        let (mut fy, mut fta) = (Vec::new(), Vec::new());
+        highpass(&y, half, &mut fy);
+        highpass_transpose(&a, half, &mut fta);
+        let lhs: f64 = fta.iter().zip(&y).map(|(u, v)| u * v).sum();
+        let rhs: f64 = a.iter().zip(&fy).map(|(u, v)| u * v).sum();
+        assert!((lhs - rhs).abs() < 1e-10, "{lhs} vs {rhs}");
+    }
+
+    #[test]
+    fn the_high_passed_fit_ignores_slow_angle_drift() {
+        // The synthetic spin-up plus a slow 5 arcsec wander of the gyro angle: the global fit
+        // is pulled off, the high-passed one is not.
+        let (time, mut inc, table) = synthetic(1e-3, 1e-5, 3);
+        for (k, x) in inc.iter_mut().enumerate().skip(1) {
+            let w = |t: f64| 5.0 / 3600.0 * (t / 7.0).sin();
+            *x += w(time[k]) - w(time[k - 1]);
+        }
+        let mut rate = Vec::new();
+        central_rate(&time, &table, 20, &mut rate);
+        let mut local = Vec::new();
+        central_rate(&time, &table, 1, &mut local);
+        let mut d = Vec::new();
+        angle_difference(&time, &inc, &table, &local, 0.005, &mut d);
+        let est = |h: usize| {
+            estimate_delay(
+                &time,
+                &d,
+                &table,
+                &rate,
+                &local,
+                0.005,
+                1e-5,
+                h,
+                &delay_fit_options(200.0),
+            )
+            .unwrap()
+            .0
+        };
+        let global = est(0);
+        let local_fit = est(200);
+        assert!((global.delay_s - 1e-3).abs() > 5e-6, "{}", global.delay_s);
+        // A 1 s window holds the wander to a curvature of 5" / 49 s^2 x 1 s^2 / 6 ~ 0.02".
+        assert!(
+            (local_fit.delay_s - 1e-3).abs() < 1e-6,
+            "{}",
+            local_fit.delay_s
+        );
     }
 }

@@ -310,11 +310,17 @@ where
             .map(|i| (i..p).map(|l| rinv[i * p + l] * r.r[l * m + p]).sum())
             .collect();
         bread = gram_inverse(&rinv, p);
-        residual.par_iter_mut().enumerate().for_each(|(k, e)| {
-            let mut x = vec![0.0; p];
-            scaled_row(k, &mut x);
-            *e = y[k] - x.iter().zip(&new).map(|(a, b)| a * b).sum::<f64>();
-        });
+        residual
+            .par_chunks_mut(CHUNK)
+            .enumerate()
+            .for_each(|(c, chunk)| {
+                let mut x = vec![0.0; p];
+                for (i, e) in chunk.iter_mut().enumerate() {
+                    let k = c * CHUNK + i;
+                    scaled_row(k, &mut x);
+                    *e = y[k] - x.iter().zip(&new).map(|(a, b)| a * b).sum::<f64>();
+                }
+            });
         let mut abs = residual.clone();
         let scale = mad_scale(&mut abs);
         final_scale = scale;
