@@ -1,5 +1,6 @@
-//! `sagnac demo`: simulate a 2-hour dithered recording, run the dithered ARW recipe on it and
-//! print recovered against injected ARW per gyro.
+//! `sagnac demo`: simulate a recording, run the ARW recipe of its mode on it and print
+//! recovered against injected ARW per gyro. The default is the paper's headline case, a
+//! 5-hour rate-biased recording at 60 deg/s; `--mode dithered` runs a 2-hour dithered one.
 
 use std::path::Path;
 use std::process::ExitCode;
@@ -11,13 +12,21 @@ use sagnac_engine::runner::{RunRequest, run as run_pipeline};
 
 use crate::simulate_cmd::{preset, write_recording};
 
-/// The recipe the demo runs (the same file as `pipelines/arw_dithered.toml`).
-const RECIPE: &str = include_str!("../pipelines/arw_dithered.toml");
+/// The recipes the demo runs (the files in `pipelines/`).
+const DITHERED: &str = include_str!("../pipelines/arw_dithered.toml");
+const RATE_BIASED: &str = include_str!("../pipelines/arw_rate_biased.toml");
+
+/// Which demo.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum DemoMode {
+    RateBiased,
+    Dithered,
+}
 /// Seed of the demo recording.
 const DEMO_SEED: u64 = 20_191_104;
 
-pub fn run(registry: &Registry, out: &Path) -> ExitCode {
-    match demo(registry, out) {
+pub fn run(registry: &Registry, out: &Path, mode: DemoMode) -> ExitCode {
+    match demo(registry, out, mode) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e}");
@@ -26,25 +35,32 @@ pub fn run(registry: &Registry, out: &Path) -> ExitCode {
     }
 }
 
-fn demo(registry: &Registry, out: &Path) -> Result<(), String> {
+fn demo(registry: &Registry, out: &Path, mode: DemoMode) -> Result<(), String> {
     let start = std::time::Instant::now();
-    if out.exists() && !out.join("arw_dithered.toml").is_file() {
+    let (preset_name, recipe_name, recipe_text) = match mode {
+        DemoMode::RateBiased => ("rate_biased", "arw_rate_biased.toml", RATE_BIASED),
+        DemoMode::Dithered => ("dithered", "arw_dithered.toml", DITHERED),
+    };
+    let is_demo = ["arw_dithered.toml", "arw_rate_biased.toml"]
+        .iter()
+        .any(|f| out.join(f).is_file());
+    if out.exists() && !is_demo {
         return Err(format!(
             "{} exists and is not a sagnac demo directory; choose another --out",
             out.display()
         ));
     }
     std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
-    let mut params = preset("dithered").expect("preset exists");
+    let mut params = preset(preset_name).expect("preset exists");
     params.seed = DEMO_SEED;
     let recording = out.join("recording.parquet");
     eprintln!(
-        "simulating {} s of dithered-mode data at 200 Hz (seed {DEMO_SEED}) ...",
+        "simulating {} s of {preset_name} data at 200 Hz (seed {DEMO_SEED}) ...",
         params.duration_s
     );
     let truth = write_recording(&params, &recording)?;
-    let recipe = out.join("arw_dithered.toml");
-    std::fs::write(&recipe, RECIPE).map_err(|e| format!("{}: {e}", recipe.display()))?;
+    let recipe = out.join(recipe_name);
+    std::fs::write(&recipe, recipe_text).map_err(|e| format!("{}: {e}", recipe.display()))?;
     eprintln!("running {} ...", recipe.display());
     let req = RunRequest {
         pipeline: recipe,
@@ -73,10 +89,31 @@ fn demo(registry: &Registry, out: &Path) -> Result<(), String> {
         .as_string::<i32>()
         .clone();
     let (n, n_err, q) = (col("N")?, col("N_err")?, col("Q")?);
-    println!(
-        "ARW of three RLGs in dithered mode, {} h at 200 Hz, 1-s averages, weighted NNLS Allan fit",
-        params.duration_s / 3600.0
-    );
+    match mode {
+        DemoMode::RateBiased => {
+            println!(
+                "ARW of three RLGs in rate-biased mode, {} h at 200 Hz and {} deg/s: delay compensated, rotation harmonics and temperature trend removed, 1-s averages, weighted NNLS Allan fit",
+                params.duration_s / 3600.0,
+                params.inner_rate_deg_s
+            );
+            if let Some((_, d)) = results.iter().find(|(n, _)| n == "sync.delay") {
+                let v = d.f64_values("delay_s").unwrap_or_default();
+                let e = d.f64_values("delay_std_s").unwrap_or_default();
+                if let (Some(v), Some(e)) = (v.first(), e.first()) {
+                    println!(
+                        "turntable delay: {:.4} +- {:.4} ms (injected {:.4} ms)",
+                        1e3 * v,
+                        1e3 * e,
+                        1e3 * truth.delay_s
+                    );
+                }
+            }
+        }
+        DemoMode::Dithered => println!(
+            "ARW of three RLGs in dithered mode, {} h at 200 Hz, 1-s averages, weighted NNLS Allan fit",
+            params.duration_s / 3600.0
+        ),
+    }
     println!();
     println!(
         "  gyro    injected N      recovered N (1 sigma)        error   in 3 sigma   Q [arcsec] (S/sqrt(12))"
@@ -104,7 +141,7 @@ fn demo(registry: &Registry, out: &Path) -> Result<(), String> {
     println!();
     println!("recording: {}", recording.display());
     println!(
-        "results:   {} (Allan deviation in adev.parquet, fit in fit.parquet)",
+        "results:   {} (Allan deviation in adev.parquet, fit in fit.parquet, plots as SVG)",
         report.out_dir.display()
     );
     println!("finished in {:.1} s", start.elapsed().as_secs_f64());

@@ -83,11 +83,15 @@ enum Command {
         #[arg(long, short = 'o')]
         out: PathBuf,
     },
-    /// Simulate a 2-hour dithered recording, run the ARW recipe on it and compare with truth.
+    /// Simulate a recording (5 h rate-biased by default), run the ARW recipe of its mode on it
+    /// and compare with truth.
     Demo {
         /// Directory for the recording, the recipe and its results.
         #[arg(long, short = 'o', default_value = "sagnac-demo")]
         out: PathBuf,
+        /// `rate-biased` (5 h at 60 deg/s, the paper's procedure) or `dithered` (2 h at rest).
+        #[arg(long, value_enum, default_value = "rate-biased")]
+        mode: demo::DemoMode,
     },
 }
 
@@ -113,7 +117,7 @@ fn main() -> ExitCode {
             Ok(sets) => simulate_cmd::run(&preset, &sets, &out),
             Err(code) => code,
         },
-        Command::Demo { out } => demo::run(&registry, &out),
+        Command::Demo { out, mode } => demo::run(&registry, &out, mode),
     }
 }
 

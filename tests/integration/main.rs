@@ -2,6 +2,7 @@
 //! library on simulated recordings.
 
 mod arw_dithered;
+mod arw_rate_biased;
 mod cli_run;
 mod cli_validate;
 mod common;
