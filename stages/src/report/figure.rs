@@ -20,14 +20,6 @@ pub enum Style {
     Errorbars,
 }
 
-impl Style {
-    /// Whether the layer is a line through its points (drawn below markers, decimated
-    /// differently).
-    pub fn is_line(self) -> bool {
-        matches!(self, Self::Line | Self::Dashed)
-    }
-}
-
 /// One layer's look; the same in every panel.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LayerLook {

@@ -123,7 +123,7 @@ pub fn factory() -> TypedFactory<PlotParams> {
             ParamDoc::required(
                 "layers",
                 "[{ input, y, style, x, lo, hi, label, where }]",
-                "what to draw, bottom to top (lines always below markers): `input` (index into inputs, default 0), `y` (numeric column), `style` (\"points\" (default), \"line\", \"dashed\", \"stems\", \"errorbars\"), optional `x` (overrides the plot's x), `lo`/`hi` (error-bar ends, errorbars only), `label` (legend text; default the y column, \"\" = none), `where` (Boolean column: draw only rows where it is true)",
+                "what to draw, in drawing order (later layers on top; the legend follows the same order): `input` (index into inputs, default 0), `y` (numeric column), `style` (\"points\" (default), \"line\", \"dashed\", \"stems\", \"errorbars\"), optional `x` (overrides the plot's x), `lo`/`hi` (error-bar ends, errorbars only), `label` (legend text; default the y column, \"\" = none), `where` (Boolean column: draw only rows where it is true)",
             ),
             ParamDoc::optional("formats", "[\"svg\" | \"png\"]", "[\"svg\", \"png\"]", "files to write"),
             ParamDoc::optional("columns", "integer", "3", "panels per row"),

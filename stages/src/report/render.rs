@@ -316,19 +316,9 @@ fn draw_panel<DB: DrawingBackend>(
     ))
     .map_err(err)?;
 
-    // Lines below markers, so that measured points stay visible over fitted curves.
-    let mut order: Vec<usize> = (0..panel.series.len().min(fig.layers.len())).collect();
-    order.sort_by_key(|&i| !fig.layers[i].style.is_line());
-    for i in order {
-        draw_series(
-            area,
-            &panel.series[i],
-            fig.layers[i].style,
-            pens[i],
-            &ys,
-            raster,
-        )
-        .map_err(err)?;
+    // In layer order: the recipe decides what lies on top.
+    for (i, series) in panel.series.iter().enumerate().take(fig.layers.len()) {
+        draw_series(area, series, fig.layers[i].style, pens[i], &ys, raster).map_err(err)?;
     }
     if panel.series.iter().all(Series::is_empty) {
         let (w, h) = area.dim_in_pixel();
@@ -381,8 +371,15 @@ fn draw_series<DB: DrawingBackend>(
             area.draw(&DashedPathElement::new(pts, pen.dash.0, pen.dash.1, stroke))?;
         }
         Style::Points => {
-            for i in distinct_pixels(&px) {
-                draw_marker(area, point(i), pen, 4)?;
+            let shown = distinct_pixels(&px);
+            // Smaller markers where there are many, so that they do not merge into a blot.
+            let r = match shown.len() {
+                0..=150 => 4,
+                151..=400 => 3,
+                _ => 2,
+            };
+            for i in shown {
+                draw_marker(area, point(i), pen, r)?;
             }
         }
         Style::Stems => {
