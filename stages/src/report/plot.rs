@@ -131,8 +131,8 @@ pub fn factory() -> TypedFactory<PlotParams> {
         ],
         inputs: vec![
             PortDoc::new("in0", "table drawn by layers with `input = 0`"),
-            PortDoc::new("in1", "optional: table drawn by layers with `input = 1`"),
-            PortDoc::new("in2", "optional: table drawn by layers with `input = 2`"),
+            PortDoc::new("in1", "table drawn by layers with `input = 1`"),
+            PortDoc::new("in2", "table drawn by layers with `input = 2`"),
         ],
         optional_inputs: 2,
         outputs: vec![PortDoc::new(
