@@ -6,3 +6,4 @@ mod arw_rate_biased;
 mod cli_run;
 mod cli_validate;
 mod common;
+mod plot;
