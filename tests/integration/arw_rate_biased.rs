@@ -10,7 +10,7 @@
 
 use sagnac_engine::config::{UnsetVars, parse_pipeline};
 use sagnac_engine::diagnostic::SourceFile;
-use sagnac_engine::exec::{NoProgress, RunOutput, execute};
+use sagnac_engine::exec::{NoProgress, RunOutput, execute_into};
 use sagnac_engine::plan::plan_pipeline;
 use sagnac_engine::stage::CreateCtx;
 use sagnac_engine::table::Table;
@@ -66,6 +66,8 @@ pub fn recipe(seed: u64, duration_s: f64, variant: Variant) -> String {
 pub struct Outcome {
     pub out: RunOutput,
     pub truth: Truth,
+    /// Where the plots went.
+    pub plots: tempfile::TempDir,
 }
 
 impl Outcome {
@@ -91,7 +93,10 @@ pub fn run(seed: u64, duration_s: f64, variant: Variant) -> Outcome {
     let registry = sagnac_stages::builtin_registry();
     let planned =
         plan_pipeline(config, &registry, &CreateCtx::default()).unwrap_or_else(|d| panic!("{d}"));
-    let out = execute(&planned, &[], 65_536, &NoProgress).unwrap_or_else(|e| panic!("{e}"));
+    // The recipe draws its plots into the result directory.
+    let plots = tempfile::tempdir().unwrap();
+    let out = execute_into(&planned, &[], 65_536, Some(plots.path()), &NoProgress)
+        .unwrap_or_else(|e| panic!("{e}"));
     // The same parameters through the simulator kernel give the truth (it is deterministic).
     let params: SimParams = toml::from_str(&sim_params(seed, duration_s).replace(", ", "\n"))
         .expect("simulator parameters");
@@ -102,7 +107,7 @@ pub fn run(seed: u64, duration_s: f64, variant: Variant) -> Outcome {
     .unwrap()
     .truth;
     let truth = Truth { params, ..truth };
-    Outcome { out, truth }
+    Outcome { out, truth, plots }
 }
 
 #[test]
@@ -117,6 +122,12 @@ fn forty_minute_run_recovers_delay_harmonics_and_arw() {
     );
     let n = o.f64s("fit", "N");
     let n_err = o.f64s("fit", "N_err");
+    for plot in ["adev", "spectrum", "trend", "sync"] {
+        for ext in ["svg", "png"] {
+            let f = o.plots.path().join(format!("{plot}.{ext}"));
+            assert!(f.is_file(), "{} missing", f.display());
+        }
+    }
     for g in 0..3 {
         assert!(
             (n[g] - N_TRUE).abs() <= 3.0 * n_err[g],
