@@ -57,6 +57,9 @@ enum Command {
         /// `text` prints the small results; `json` prints exactly the summary on stdout.
         #[arg(long, value_enum, default_value = "text")]
         format: Format,
+        /// Load a plugin library (repeatable); its stages can then be used like built-ins.
+        #[arg(long = "plugin", value_name = "PATH")]
+        plugins: Vec<PathBuf>,
     },
     /// Check a pipeline without running it (plans against the input's schema when given).
     Validate {
@@ -65,11 +68,17 @@ enum Command {
         input: Option<PathBuf>,
         #[arg(long = "set", value_name = "NAME=VALUE")]
         sets: Vec<String>,
+        /// Load a plugin library (repeatable); its stages can then be used like built-ins.
+        #[arg(long = "plugin", value_name = "PATH")]
+        plugins: Vec<PathBuf>,
     },
     /// List the stage types, or show the documentation of one.
     Stages {
         /// A stage type.
         kind: Option<String>,
+        /// Load a plugin library (repeatable); its stages can then be used like built-ins.
+        #[arg(long = "plugin", value_name = "PATH")]
+        plugins: Vec<PathBuf>,
     },
     /// Write a simulated recording (Parquet or CSV) with its truth in the file metadata.
     Simulate {
@@ -93,7 +102,16 @@ enum Command {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    let registry = sagnac_stages::builtin_registry();
+    let mut registry = sagnac_stages::builtin_registry();
+    let plugins = match &cli.command {
+        Command::Run { plugins, .. }
+        | Command::Validate { plugins, .. }
+        | Command::Stages { plugins, .. } => plugins.as_slice(),
+        _ => &[],
+    };
+    if let Err(code) = load_plugins(&mut registry, plugins) {
+        return code;
+    }
     match cli.command {
         Command::Run {
             pipeline,
@@ -102,18 +120,36 @@ fn main() -> ExitCode {
             out,
             threads,
             format,
+            ..
         } => cmd_run(&registry, pipeline, &inputs, &sets, out, threads, format),
         Command::Validate {
             pipeline,
             input,
             sets,
+            ..
         } => cmd_validate(&registry, &pipeline, input.as_deref(), &sets),
-        Command::Stages { kind } => cmd_stages(&registry, kind.as_deref()),
+        Command::Stages { kind, .. } => cmd_stages(&registry, kind.as_deref()),
         Command::Simulate { preset, sets, out } => match parse_sets(&sets) {
             Ok(sets) => simulate_cmd::run(&preset, &sets, &out),
             Err(code) => code,
         },
         Command::Demo { out } => demo::run(&registry, &out),
+    }
+}
+
+/// Loads `--plugin` libraries into the registry; every failure is reported, then exit code 2.
+fn load_plugins(registry: &mut Registry, paths: &[PathBuf]) -> Result<(), ExitCode> {
+    let mut ok = true;
+    for p in paths {
+        if let Err(e) = sagnac_engine::plugin::load_into(registry, p) {
+            eprint!("{}", Diagnostic::new(format!("{e} (from `--plugin`)")));
+            ok = false;
+        }
+    }
+    if ok {
+        Ok(())
+    } else {
+        Err(ExitCode::from(EXIT_INVALID))
     }
 }
 

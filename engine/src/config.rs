@@ -550,7 +550,7 @@ impl Parser<'_> {
                 self.unknown_key(k, &["paths"], "key in `[plugins]`");
                 continue;
             }
-            let Some(toml::Value::Array(items)) = self.substituted(val) else {
+            let DeValue::Array(items) = val.get_ref() else {
                 self.errors.push(
                     Diagnostic::new("`paths` must be an array of strings")
                         .at(self.source, val.span()),
@@ -558,11 +558,15 @@ impl Parser<'_> {
                 continue;
             };
             for item in items {
-                match item {
-                    toml::Value::String(s) => out.push((base.join(s), val.span())),
-                    _ => self.errors.push(
-                        Diagnostic::new("plugin paths must be strings").at(self.source, val.span()),
+                match self.substituted(item) {
+                    Some(toml::Value::String(s)) if !s.is_empty() => {
+                        out.push((base.join(s), item.span()));
+                    }
+                    Some(_) => self.errors.push(
+                        Diagnostic::new("a plugin path must be a non-empty string")
+                            .at(self.source, item.span()),
                     ),
+                    None => {}
                 }
             }
         }

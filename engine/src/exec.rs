@@ -7,6 +7,7 @@ use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
 use arrow::array::RecordBatch;
+use arrow::datatypes::SchemaRef;
 use rayon::prelude::*;
 
 use crate::error::{RunError, StageError};
@@ -183,10 +184,6 @@ fn run_stage(st: &PlannedStage, inputs: &[Table], ctx: &ExecCtx) -> Result<Vec<T
 
 /// Checks a stage's outputs against its plan and gives them the planned field metadata (so
 /// units and sample rate are exactly what planning promised downstream stages).
-///
-/// An output may leave out planned columns that no consumer demanded (a reader projects only
-/// what is read), but every demanded column must be there, and every column present must
-/// have the planned name and type.
 fn conform_to_plan(
     st: &PlannedStage,
     demand: &[Option<BTreeSet<String>>],
@@ -196,16 +193,48 @@ fn conform_to_plan(
         stage: st.id.clone(),
         message,
     };
-    if tables.len() != st.plan.outputs.len() {
-        return Err(contract(format!(
-            "returned {} tables, planned {}",
-            tables.len(),
-            st.plan.outputs.len()
-        )));
-    }
+    let targets =
+        check_outputs(&st.plan.outputs, &st.port_names, demand, &tables).map_err(contract)?;
     tables
         .into_iter()
-        .zip(&st.plan.outputs)
+        .zip(targets)
+        .map(|(t, target)| {
+            if t.schema() == &target {
+                return Ok(t);
+            }
+            let batches = t
+                .batches()
+                .iter()
+                .map(|b| RecordBatch::try_new(target.clone(), b.columns().to_vec()))
+                .collect::<Result<Vec<_>, _>>()
+                .map_err(|e| contract(e.to_string()))?;
+            Table::new(target, batches).map_err(|e| contract(e.to_string()))
+        })
+        .collect()
+}
+
+/// Checks outputs against the planned schema of each port and returns the schema each table
+/// must carry: the planned one, or its projection on the columns present.
+///
+/// An output may leave out planned columns that no consumer demanded (a reader projects only
+/// what is read), but every demanded column must be there, and every column present must
+/// have the planned name and type, in the planned order.
+pub fn check_outputs(
+    planned: &[SchemaRef],
+    port_names: &[String],
+    demand: &[Option<BTreeSet<String>>],
+    tables: &[Table],
+) -> Result<Vec<SchemaRef>, String> {
+    if tables.len() != planned.len() {
+        return Err(format!(
+            "returned {} tables, planned {}",
+            tables.len(),
+            planned.len()
+        ));
+    }
+    tables
+        .iter()
+        .zip(planned)
         .enumerate()
         .map(|(port, (t, planned))| {
             let got = t.schema();
@@ -217,12 +246,12 @@ fn conform_to_plan(
                     .join(", ")
             };
             let mismatch = || {
-                contract(format!(
+                format!(
                     "output port `{}` has columns [{}], planned [{}]",
-                    st.port_names[port],
+                    port_names.get(port).map_or("?", String::as_str),
                     show(got),
                     show(planned)
-                ))
+                )
             };
             let mut indices = Vec::with_capacity(got.fields().len());
             for f in got.fields() {
@@ -239,25 +268,13 @@ fn conform_to_plan(
             if !demanded_present || indices.windows(2).any(|w| w[0] >= w[1]) {
                 return Err(mismatch());
             }
-            let target = if complete {
-                planned.clone()
+            if complete {
+                Ok(planned.clone())
             } else {
-                Arc::new(
-                    planned
-                        .project(&indices)
-                        .map_err(|e| contract(e.to_string()))?,
-                )
-            };
-            if got == &target {
-                return Ok(t);
+                Ok(Arc::new(
+                    planned.project(&indices).map_err(|e| e.to_string())?,
+                ))
             }
-            let batches = t
-                .batches()
-                .iter()
-                .map(|b| RecordBatch::try_new(target.clone(), b.columns().to_vec()))
-                .collect::<Result<Vec<_>, _>>()
-                .map_err(|e| contract(e.to_string()))?;
-            Table::new(target, batches).map_err(|e| contract(e.to_string()))
         })
         .collect()
 }

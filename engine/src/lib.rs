@@ -12,6 +12,7 @@ pub mod exec;
 pub mod graph;
 pub mod output;
 pub mod plan;
+pub mod plugin;
 pub mod registry;
 pub mod runner;
 pub mod schema;

@@ -13,6 +13,7 @@ use crate::diagnostic::Diagnostics;
 use crate::exec::{Progress, RunOutput, execute};
 use crate::output::{StagingDir, write_json, write_results};
 use crate::plan::{PlannedPipeline, plan_pipeline};
+use crate::plugin::with_pipeline_plugins;
 use crate::registry::Registry;
 use crate::stage::CreateCtx;
 use crate::table::Table;
@@ -92,11 +93,12 @@ pub fn prepare(
         UnsetVars::Error
     };
     let config: PipelineConfig = load_pipeline(pipeline, sets, unset)?;
+    let registry = with_pipeline_plugins(registry, &config)?;
     let ctx = CreateCtx {
         offline,
         pipeline_dir: pipeline.parent().map(Path::to_path_buf).unwrap_or_default(),
     };
-    plan_pipeline(config, registry, &ctx)
+    plan_pipeline(config, &registry, &ctx)
 }
 
 fn thread_pool(threads: usize) -> Result<rayon::ThreadPool, RunFailure> {
@@ -156,7 +158,9 @@ pub fn run(
     // Batch. A problem that no input file can fix (a TOML or stage-type error) is invalid for
     // all files alike; data-dependent planning errors fail only their file.
     if let Err(d) = &planned
-        && load_pipeline(&req.pipeline, &sets_for(req, first), UnsetVars::Error).is_err()
+        && load_pipeline(&req.pipeline, &sets_for(req, first), UnsetVars::Error)
+            .and_then(|c| with_pipeline_plugins(registry, &c).map(drop))
+            .is_err()
     {
         return Err(RunFailure::Invalid(d.clone()));
     }
