@@ -5,3 +5,4 @@ mod arw_dithered;
 mod cli_run;
 mod cli_validate;
 mod common;
+mod plugins;

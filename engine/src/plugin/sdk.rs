@@ -3,10 +3,11 @@
 //! [`crate::export_plugin!`] and write no `unsafe` themselves.
 
 use std::any::Any;
+use std::cell::{Cell, RefCell};
 use std::ffi::c_void;
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::path::PathBuf;
-use std::sync::{Arc, OnceLock};
+use std::sync::{Arc, Once, OnceLock};
 
 use arrow::datatypes::{Schema, SchemaRef};
 use arrow::ffi::FFI_ArrowSchema;
@@ -50,6 +51,7 @@ pub fn register(
     version: &'static str,
     factories: fn() -> Vec<Box<dyn StageFactory>>,
 ) -> *const PluginDescriptor {
+    install_panic_hook();
     let reg =
         cell.get_or_init(
             || match catch_unwind(factories).map_err(|p| panic_message(p.as_ref())) {
@@ -136,6 +138,30 @@ pub(crate) fn panic_message(payload: &(dyn Any + Send)) -> String {
         .unwrap_or_else(|| "unknown panic".to_owned())
 }
 
+thread_local! {
+    /// True while this thread is inside an exported call, whose panics become errors.
+    static IN_CALL: Cell<bool> = const { Cell::new(false) };
+    /// Where the last caught panic happened.
+    static PANIC_LOCATION: RefCell<Option<String>> = const { RefCell::new(None) };
+}
+
+/// A panic inside an exported call is reported in the call's error, with its location, instead
+/// of being printed by the panic hook; panics elsewhere go to the previous hook as before.
+fn install_panic_hook() {
+    static ONCE: Once = Once::new();
+    ONCE.call_once(|| {
+        let previous = std::panic::take_hook();
+        std::panic::set_hook(Box::new(move |info| {
+            if IN_CALL.with(Cell::get) {
+                let at = info.location().map(ToString::to_string);
+                PANIC_LOCATION.with(|l| *l.borrow_mut() = at);
+            } else {
+                previous(info);
+            }
+        }));
+    });
+}
+
 /// A failed call: the status and its text.
 type Failure = (Status, String);
 
@@ -145,10 +171,19 @@ fn bad_call(message: impl Into<String>) -> Failure {
 
 /// Runs `body`, turning an error or a panic into a status and an allocated error.
 fn guarded(out_error: *mut *mut PluginError, body: impl FnOnce() -> Result<(), Failure>) -> Status {
-    let (status, text) = match catch_unwind(AssertUnwindSafe(body)) {
+    let was_in_call = IN_CALL.with(|c| c.replace(true));
+    let outcome = catch_unwind(AssertUnwindSafe(body));
+    IN_CALL.with(|c| c.set(was_in_call));
+    let (status, text) = match outcome {
         Ok(Ok(())) => return Status::OK,
         Ok(Err(failure)) => failure,
-        Err(payload) => (Status::PANIC, panic_message(payload.as_ref())),
+        Err(payload) => {
+            let message = panic_message(payload.as_ref());
+            match PANIC_LOCATION.with(|l| l.borrow_mut().take()) {
+                Some(at) => (Status::PANIC, format!("{message} (at {at})")),
+                None => (Status::PANIC, message),
+            }
+        }
     };
     if !out_error.is_null() {
         let text: Box<str> = text.into_boxed_str();
