@@ -7,3 +7,4 @@ mod cli_run;
 mod cli_validate;
 mod common;
 mod plot;
+mod plugins;
