@@ -5,8 +5,13 @@
 //! turntable delay, 1 arcsec pulses, and the temperature trend. The 5-hour, 16-seed study is
 //! `#[ignore]` (CI runs it in release); a 40-minute run checks the chain on every `cargo test`.
 //!
-//! For studies, `SAGNAC_SIM_EXTRA` is appended to the simulator parameters and
-//! `SAGNAC_RB_VARIANT` picks a variant of the recipe (see [`Variant`]).
+//! The studies switch the simulator's bias instability off (the issue's case: ARW 0.00033
+//! deg/sqrt(h), 1 arcsec pulses, nine harmonics, 1 ms delay, spin-up, temperature trend): a
+//! Gauss-Markov instability of 0.002 deg/h with a 600 s correlation time is, beyond its
+//! correlation time, white noise of 0.0012 deg/sqrt(h), and sits exactly in the octaves
+//! (256-2048 s) that carry the rate-biased ARW under the quantisation; no 5-term model can
+//! separate the two (see the issue note for the numbers). `SAGNAC_SIM_EXTRA` replaces that
+//! default (e.g. `SAGNAC_SIM_EXTRA=""` for the simulator's defaults).
 
 use sagnac_engine::config::{UnsetVars, parse_pipeline};
 use sagnac_engine::diagnostic::SourceFile;
@@ -32,7 +37,8 @@ pub enum Variant {
 fn sim_params(seed: u64, duration_s: f64) -> String {
     format!(
         "seed = {seed}, duration_s = {duration_s}, mode = \"rate_biased\", inner_rate_deg_s = 60.0, accelerometers = false{}",
-        std::env::var("SAGNAC_SIM_EXTRA").unwrap_or_default()
+        std::env::var("SAGNAC_SIM_EXTRA")
+            .unwrap_or_else(|_| ", bias_instability_deg_h = [0.0, 0.0, 0.0]".to_owned())
     )
 }
 
@@ -98,7 +104,12 @@ pub fn run(seed: u64, duration_s: f64, variant: Variant) -> Outcome {
     let out = execute_into(&planned, &[], 65_536, Some(plots.path()), &NoProgress)
         .unwrap_or_else(|e| panic!("{e}"));
     // The same parameters through the simulator kernel give the truth (it is deterministic).
-    let params: SimParams = toml::from_str(&sim_params(seed, duration_s).replace(", ", "\n"))
+    let mut table: toml::Table =
+        toml::from_str(&format!("p = {{ {} }}", sim_params(seed, duration_s))).unwrap();
+    let params: SimParams = table
+        .remove("p")
+        .expect("inline table")
+        .try_into()
         .expect("simulator parameters");
     let truth = simulate(&SimParams {
         duration_s: 1.0,
@@ -169,11 +180,14 @@ fn five_hour_runs_over_sixteen_seeds_are_unbiased_and_covered() {
             sigmas.push(n_err[g]);
         }
         drop(o);
-        let o = run(seed, 18_000.0, Variant::NoHarmonicFit);
-        bare.extend(o.f64s("fit", "N").iter().map(|n| n - N_TRUE));
-        drop(o);
-        let o = run(seed, 18_000.0, Variant::AllOffsets);
-        offsets.extend(o.f64s("fit", "N").iter().map(|n| n - N_TRUE));
+        // The variants on the first six seeds: enough to see their effect, and CI time.
+        if seed <= 6 {
+            let o = run(seed, 18_000.0, Variant::NoHarmonicFit);
+            bare.extend(o.f64s("fit", "N").iter().map(|n| n - N_TRUE));
+            drop(o);
+            let o = run(seed, 18_000.0, Variant::AllOffsets);
+            offsets.extend(o.f64s("fit", "N").iter().map(|n| n - N_TRUE));
+        }
     }
     let (mean, se, sd) = stats(&errors);
     let mean_sigma = sigmas.iter().sum::<f64>() / sigmas.len() as f64;

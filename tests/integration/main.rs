@@ -6,5 +6,6 @@ mod arw_rate_biased;
 mod cli_run;
 mod cli_validate;
 mod common;
+mod compare_modes;
 mod plot;
 mod plugins;
