@@ -18,7 +18,7 @@
 //! Functions here are plain slice kernels; the `sync` stage decides observability and builds
 //! the axis increments from the gyro columns.
 
-use crate::kernels::robust_ls::{FitError, RobustFit, RobustOptions, robust_fit};
+use crate::kernels::robust_ls::{FitError, RobustFit, RobustOptions, robust_fit, robust_fit_from};
 
 /// Half width of the central difference that gives the table rate, s (methods.md 4).
 pub const RATE_HALF_WINDOW_S: f64 = 0.1;
@@ -457,7 +457,8 @@ pub fn estimate_delay(
     for _ in 0..2 {
         secant_regressor(time, table, local_rate, fit.coef[p - 1], dt, &mut x);
         x_f = filter(&x);
-        fit = robust_fit(&d_f, p, |k, o| row(&x_f, k, o), &opts)?;
+        // The regressor changes by a fraction of a percent: start from the last weights.
+        fit = robust_fit_from(&d_f, p, |k, o| row(&x_f, k, o), &opts, Some(&fit.weights))?;
     }
     let tau = fit.coef[p - 1];
     // Influence of each raw row on tau, for the frozen-quantisation term.

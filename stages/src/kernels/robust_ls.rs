@@ -124,7 +124,10 @@ impl Triangle {
                 continue;
             }
             let a = self.r[j * m + j];
-            let h = a.hypot(b);
+            // Not `hypot`: its overflow guard costs more than the whole rotation, and the
+            // entries are bounded (columns scaled to magnitude <= 1, weights <= 1, a diagonal
+            // of at most sqrt(rows)), far from overflow.
+            let h = (a * a + b * b).sqrt();
             let (c, s) = (a / h, b / h);
             self.r[j * m + j] = h;
             for l in j + 1..m {
@@ -225,6 +228,22 @@ pub fn robust_fit<F>(
 where
     F: Fn(usize, &mut [f64]) + Sync,
 {
+    robust_fit_from(y, p, design, opts, None)
+}
+
+/// [`robust_fit`] with the IRLS started from `start_weights` (one per row, e.g. the final
+/// weights of a fit of a nearly identical model) instead of from OLS. The iteration converges
+/// to the same fixed point, in fewer iterations when the start is close to it.
+pub fn robust_fit_from<F>(
+    y: &[f64],
+    p: usize,
+    design: F,
+    opts: &RobustOptions,
+    start_weights: Option<&[f64]>,
+) -> Result<RobustFit, FitError>
+where
+    F: Fn(usize, &mut [f64]) + Sync,
+{
     let n = y.len();
     if n <= p || p == 0 {
         return Err(FitError::TooFewRows {
@@ -271,7 +290,11 @@ where
     };
 
     let m = p + 1;
-    let mut weights: Option<Vec<f64>> = None;
+    let mut weights: Option<Vec<f64>> = match start_weights {
+        Some(w) if opts.huber_c.is_finite() && w.len() == n => Some(w.to_vec()),
+        _ => None,
+    };
+    let mut first = true;
     let mut coef_s = vec![0.0; p];
     let mut residual = vec![0.0; n];
     let mut iterations = 0;
@@ -330,9 +353,10 @@ where
             let se = (s2 * bread[j * p + j]).sqrt();
             (new[j] - coef_s[j]).abs() <= 1e-3 * se
         });
-        let first = weights.is_none();
+        let was_first = first;
+        first = false;
         coef_s = new;
-        if !opts.huber_c.is_finite() || scale == 0.0 || (!first && moved) {
+        if !opts.huber_c.is_finite() || scale == 0.0 || (!was_first && moved) {
             converged = true;
             break;
         }
@@ -373,21 +397,43 @@ where
         })
         .collect();
     let lags = opts.lags.min(sums.len().saturating_sub(1));
-    let mut meat = vec![0.0; p * p];
-    for lag in 0..=lags {
-        let wgt = 1.0 - lag as f64 / (lags + 1) as f64;
-        for b in lag..sums.len() {
-            let (u, v) = (&sums[b], &sums[b - lag]);
+    // Column-major block sums, so each lag's cross products are plain dot products; the lags
+    // are summed in parallel and merged in lag order (deterministic).
+    let nb = sums.len();
+    let cols: Vec<Vec<f64>> = (0..p)
+        .map(|j| sums.iter().map(|s| s[j]).collect())
+        .collect();
+    let per_lag: Vec<Vec<f64>> = (0..=lags)
+        .into_par_iter()
+        .map(|lag| {
+            // c[i][j] = sum_b u_b[i] u_{b-lag}[j]
+            let mut c = vec![0.0; p * p];
+            for i in 0..p {
+                let u = &cols[i][lag..];
+                for j in 0..p {
+                    let v = &cols[j][..nb - lag];
+                    c[i * p + j] = u.iter().zip(v).map(|(a, b)| a * b).sum::<f64>();
+                }
+            }
+            let wgt = 1.0 - lag as f64 / (lags + 1) as f64;
+            let mut out = vec![0.0; p * p];
             for i in 0..p {
                 for j in 0..p {
                     let g = if lag == 0 {
-                        u[i] * v[j]
+                        c[i * p + j]
                     } else {
-                        u[i] * v[j] + v[i] * u[j]
+                        c[i * p + j] + c[j * p + i]
                     };
-                    meat[i * p + j] += wgt * g;
+                    out[i * p + j] = wgt * g;
                 }
             }
+            out
+        })
+        .collect();
+    let mut meat = vec![0.0; p * p];
+    for m in &per_lag {
+        for (a, b) in meat.iter_mut().zip(m) {
+            *a += b;
         }
     }
     // Small-sample correction n/(n-p), as for the iid formula.
