@@ -117,25 +117,12 @@ impl Triangle {
 
     /// Rotates `row` (length `m`, consumed) into the factor.
     fn add_row(&mut self, row: &mut [f64]) {
-        let m = self.m;
-        for j in 0..m {
-            let b = row[j];
-            if b == 0.0 {
-                continue;
-            }
-            let a = self.r[j * m + j];
-            // Not `hypot`: its overflow guard costs more than the whole rotation, and the
-            // entries are bounded (columns scaled to magnitude <= 1, weights <= 1, a diagonal
-            // of at most sqrt(rows)), far from overflow.
-            let h = (a * a + b * b).sqrt();
-            let (c, s) = (a / h, b / h);
-            self.r[j * m + j] = h;
-            for l in j + 1..m {
-                let rj = self.r[j * m + l];
-                let xl = row[l];
-                self.r[j * m + l] = c * rj + s * xl;
-                row[l] = c * xl - s * rj;
-            }
+        // The common sizes with the loop bounds known at compile time (unrolled).
+        match self.m {
+            3 => rotate_in::<3>(&mut self.r, row),
+            4 => rotate_in::<4>(&mut self.r, row),
+            5 => rotate_in::<5>(&mut self.r, row),
+            m => rotate_in_dyn(m, &mut self.r, row),
         }
     }
 
@@ -145,6 +132,39 @@ impl Triangle {
         for i in 0..m {
             row.copy_from_slice(&other.r[i * m..(i + 1) * m]);
             self.add_row(&mut row);
+        }
+    }
+}
+
+/// Givens rotations of `row` into the upper triangle `r` (row-major `M x M`).
+fn rotate_in<const M: usize>(r: &mut [f64], row: &mut [f64]) {
+    rotate_rows(M, &mut r[..M * M], &mut row[..M]);
+}
+
+/// [`rotate_in`] for any size.
+fn rotate_in_dyn(m: usize, r: &mut [f64], row: &mut [f64]) {
+    rotate_rows(m, r, row);
+}
+
+#[inline(always)]
+fn rotate_rows(m: usize, r: &mut [f64], row: &mut [f64]) {
+    for j in 0..m {
+        let b = row[j];
+        if b == 0.0 {
+            continue;
+        }
+        let a = r[j * m + j];
+        // Not `hypot`: its overflow guard costs more than the whole rotation, and the entries
+        // are bounded (columns scaled to magnitude <= 1, weights <= 1, a diagonal of at most
+        // sqrt(rows)), far from overflow.
+        let h = (a * a + b * b).sqrt();
+        let (c, s) = (a / h, b / h);
+        r[j * m + j] = h;
+        for l in j + 1..m {
+            let rj = r[j * m + l];
+            let xl = row[l];
+            r[j * m + l] = c * rj + s * xl;
+            row[l] = c * xl - s * rj;
         }
     }
 }
