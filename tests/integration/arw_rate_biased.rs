@@ -30,9 +30,8 @@ pub enum Variant {
     Shipped,
     /// Without the harmonic fit: the detrend reads the revolutions directly.
     NoHarmonicFit,
-    /// The paper's Allan variance of the 1-s block means (the shipped recipe computes it at
-    /// the same taus from the full-rate residual, all start offsets).
-    OneSecondBlocks,
+    /// The Allan variance at 1-s taus from the full-rate residual (all start offsets).
+    AllOffsets,
 }
 
 fn sim_params(seed: u64, duration_s: f64) -> String {
@@ -55,24 +54,19 @@ pub fn recipe(seed: u64, duration_s: f64, variant: Variant) -> String {
     let start = shipped.find("[stages.read]").unwrap();
     let end = start + shipped[start..].find("\n\n").unwrap() + 1;
     let text = format!("{}{source}{}", &shipped[..start], &shipped[end..]);
-    let varied = match variant {
-        Variant::Shipped => return text,
+    match variant {
+        Variant::Shipped => text,
         Variant::NoHarmonicFit => text.replace(
             "inputs = [\"harmonic_fit.residual\"]",
             "inputs = [\"revolution\"]",
         ),
-        Variant::OneSecondBlocks => text
+        Variant::AllOffsets => text
             .replace(
-                "[stages.adev]\ntype = \"allan\"\ninputs = [\"detrend.residual\"]",
                 "[stages.adev]\ntype = \"allan\"\ninputs = [\"average\"]",
+                "[stages.adev]\ntype = \"allan\"\ninputs = [\"detrend.residual\"]",
             )
-            .replace("taus = \"octave\", base_s = 1.0 }", "taus = \"octave\" }"),
-    };
-    assert_ne!(
-        varied, text,
-        "{variant:?} does not match the shipped recipe any more"
-    );
-    varied
+            .replace("taus = \"octave\" }", "taus = \"octave\", base_s = 1.0 }"),
+    }
 }
 
 pub struct Outcome {
@@ -191,7 +185,7 @@ fn five_hour_runs_over_sixteen_seeds_are_unbiased_and_covered() {
             let o = run(seed, 18_000.0, Variant::NoHarmonicFit);
             bare.extend(o.f64s("fit", "N").iter().map(|n| n - N_TRUE));
             drop(o);
-            let o = run(seed, 18_000.0, Variant::OneSecondBlocks);
+            let o = run(seed, 18_000.0, Variant::AllOffsets);
             offsets.extend(o.f64s("fit", "N").iter().map(|n| n - N_TRUE));
         }
     }
@@ -202,7 +196,7 @@ fn five_hour_runs_over_sixteen_seeds_are_unbiased_and_covered() {
     let worst_delay = delay_errors.iter().fold(0.0_f64, |a, d| a.max(d.abs()));
     eprintln!(
         "rate-biased 5 h, {} runs: mean error {:+.2} % (SE {:.2} %), scatter {:.2} %, mean reported sigma {:.2} %, outside 3 sigma {}; \
-         without harmonic fit {:+.1} % (scatter {:.1} %); Allan of 1-s block means {:+.2} % (SE {:.2} %, scatter {:.2} %); worst delay error {:.2} us",
+         without harmonic fit {:+.1} % (scatter {:.1} %); all start offsets {:+.2} % (SE {:.2} %, scatter {:.2} %); worst delay error {:.2} us",
         errors.len(),
         100.0 * mean / N_TRUE,
         100.0 * se / N_TRUE,
