@@ -146,7 +146,7 @@ fn rotate_in_dyn(m: usize, r: &mut [f64], row: &mut [f64]) {
     rotate_rows(m, r, row);
 }
 
-#[inline(always)]
+#[inline]
 fn rotate_rows(m: usize, r: &mut [f64], row: &mut [f64]) {
     for j in 0..m {
         let b = row[j];
