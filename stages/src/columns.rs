@@ -28,6 +28,34 @@ pub fn numeric_columns<'a>(
     Ok(fields)
 }
 
+/// Checks the named columns like [`numeric_columns`] and that they share one unit, which it
+/// returns (`None` when they have none); all problems at once in `errors`.
+pub fn common_unit(
+    schema: &Schema,
+    columns: &[String],
+    param: &str,
+    errors: &mut Vec<PlanError>,
+) -> Option<String> {
+    match numeric_columns(schema, columns, param) {
+        Ok(fields) => {
+            let units: Vec<Option<&str>> = fields.iter().map(|f| unit_of(f)).collect();
+            if units.windows(2).any(|w| w[0] != w[1]) {
+                errors.push(
+                    PlanError::invalid(
+                        "the columns have different units; scale them to one unit first",
+                    )
+                    .at_param(Some(param)),
+                );
+            }
+            units.first().copied().flatten().map(str::to_owned)
+        }
+        Err(e) => {
+            errors.push(e);
+            None
+        }
+    }
+}
+
 /// The parsed unit of a column, or an error saying what kind was expected.
 pub fn unit_in(field: &Field, kinds: &[Kind], param: &str) -> Result<Unit, PlanError> {
     let expected = || {

@@ -16,7 +16,7 @@ use sagnac_engine::{
 };
 use serde::Deserialize;
 
-use crate::columns::numeric_columns;
+use crate::columns::common_unit;
 use crate::kernels::angle::interval_centred;
 use crate::kernels::harmonic_fit::{
     HarmonicScratch, HarmonicSums, accumulate, amplitude_phase, subtract,
@@ -183,22 +183,7 @@ impl HarmonicFit {
     fn check(&self, inputs: &[SchemaRef]) -> Result<Option<String>, PlanError> {
         let schema = &inputs[0];
         let mut errors = Vec::new();
-        let mut unit = None;
-        match numeric_columns(schema, &self.params.columns, "columns") {
-            Ok(fields) => {
-                let units: Vec<Option<&str>> = fields.iter().map(|f| unit_of(f)).collect();
-                if units.windows(2).any(|w| w[0] != w[1]) {
-                    errors.push(
-                        PlanError::invalid(
-                            "the columns have different units; scale them to one unit first",
-                        )
-                        .at_param(Some("columns")),
-                    );
-                }
-                unit = units.first().copied().flatten().map(str::to_owned);
-            }
-            Err(e) => errors.push(e),
-        }
+        let unit = common_unit(schema, &self.params.columns, "columns", &mut errors);
         for (name, ty) in [
             (REVOLUTION, DataType::UInt32),
             (THETA, DataType::Float64),

@@ -5,14 +5,14 @@ use std::sync::Arc;
 use arrow::array::{ArrayRef, BooleanArray, Float64Array, StringArray, UInt32Array};
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use rayon::prelude::*;
-use sagnac_engine::schema::{field, require_column, sample_rate, unit_of};
+use sagnac_engine::schema::{field, require_column, sample_rate};
 use sagnac_engine::{
     CreateCtx, ExecCtx, Needs, ParamDoc, ParamError, PlanError, PortDoc, Stage, StageDoc,
     StageError, StagePlan, Table, TypedFactory,
 };
 use serde::Deserialize;
 
-use crate::columns::numeric_columns;
+use crate::columns::common_unit;
 use crate::kernels::angle::interval_centred;
 use crate::kernels::spectrum::{
     AmplitudeSpectrum, HarmonicSpectrum, concatenated_harmonics, median, resample_revolution,
@@ -159,22 +159,7 @@ fn spectrum_schema(unit: Option<&str>) -> SchemaRef {
 impl Spectrum {
     fn check(&self, schema: &Schema) -> Result<Option<String>, PlanError> {
         let mut errors = Vec::new();
-        let mut unit = None;
-        match numeric_columns(schema, &self.params.columns, "columns") {
-            Ok(fields) => {
-                let units: Vec<Option<&str>> = fields.iter().map(|f| unit_of(f)).collect();
-                if units.windows(2).any(|w| w[0] != w[1]) {
-                    errors.push(
-                        PlanError::invalid(
-                            "the columns have different units; scale them to one unit first",
-                        )
-                        .at_param(Some("columns")),
-                    );
-                }
-                unit = units.first().copied().flatten().map(str::to_owned);
-            }
-            Err(e) => errors.push(e),
-        }
+        let unit = common_unit(schema, &self.params.columns, "columns", &mut errors);
         for (name, types) in [
             (REVOLUTION, &[DataType::UInt32][..]),
             (THETA, &[DataType::Float64][..]),
