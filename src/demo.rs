@@ -2,6 +2,7 @@
 //! recovered against injected ARW per gyro. The default is the paper's headline case, a
 //! 5-hour rate-biased recording at 60 deg/s; `--mode dithered` runs a 2-hour dithered one.
 
+use crate::stdout::outln;
 use std::path::Path;
 use std::process::ExitCode;
 
@@ -91,7 +92,7 @@ fn demo(registry: &Registry, out: &Path, mode: DemoMode) -> Result<(), String> {
     let (n, n_err, q) = (col("N")?, col("N_err")?, col("Q")?);
     match mode {
         DemoMode::RateBiased => {
-            println!(
+            outln!(
                 "ARW of three RLGs in rate-biased mode, {} h at 200 Hz and {} deg/s: delay compensated, rotation harmonics and temperature trend removed, 1-s averages, weighted NNLS Allan fit",
                 params.duration_s / 3600.0,
                 params.inner_rate_deg_s
@@ -100,7 +101,7 @@ fn demo(registry: &Registry, out: &Path, mode: DemoMode) -> Result<(), String> {
                 let v = d.f64_values("delay_s").unwrap_or_default();
                 let e = d.f64_values("delay_std_s").unwrap_or_default();
                 if let (Some(v), Some(e)) = (v.first(), e.first()) {
-                    println!(
+                    outln!(
                         "turntable delay: {:.4} +- {:.4} ms (injected {:.4} ms)",
                         1e3 * v,
                         1e3 * e,
@@ -109,20 +110,20 @@ fn demo(registry: &Registry, out: &Path, mode: DemoMode) -> Result<(), String> {
                 }
             }
         }
-        DemoMode::Dithered => println!(
+        DemoMode::Dithered => outln!(
             "ARW of three RLGs in dithered mode, {} h at 200 Hz, 1-s averages, weighted NNLS Allan fit",
             params.duration_s / 3600.0
         ),
     }
-    println!();
-    println!(
+    outln!();
+    outln!(
         "  gyro    injected N      recovered N (1 sigma)        error   in 3 sigma   Q [arcsec] (S/sqrt(12))"
     );
-    println!("          [deg/sqrt(h)]   [deg/sqrt(h)]");
+    outln!("          [deg/sqrt(h)]   [deg/sqrt(h)]");
     for i in 0..b.num_rows() {
         let injected = truth.arw_deg_rth[i];
         let err = n.value(i) - injected;
-        println!(
+        outln!(
             "  {:6}  {:<14.6}  {:.6} +- {:.6}       {:+6.1} %   {:<10}   {:.3} ({:.3})",
             channel.value(i),
             injected,
@@ -138,12 +139,12 @@ fn demo(registry: &Registry, out: &Path, mode: DemoMode) -> Result<(), String> {
             truth.pulse_weight_arcsec[i] / 12f64.sqrt(),
         );
     }
-    println!();
-    println!("recording: {}", recording.display());
-    println!(
+    outln!();
+    outln!("recording: {}", recording.display());
+    outln!(
         "results:   {} (Allan deviation in adev.parquet, fit in fit.parquet, plots as SVG)",
         report.out_dir.display()
     );
-    println!("finished in {:.1} s", start.elapsed().as_secs_f64());
+    outln!("finished in {:.1} s", start.elapsed().as_secs_f64());
     Ok(())
 }

@@ -5,8 +5,11 @@ mod demo;
 mod progress;
 mod report;
 mod simulate_cmd;
+mod stdout;
 
 use std::path::PathBuf;
+
+use crate::stdout::outln;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand, ValueEnum};
@@ -60,6 +63,9 @@ enum Command {
         /// Load a plugin library (repeatable); its stages can then be used like built-ins.
         #[arg(long = "plugin", value_name = "PATH")]
         plugins: Vec<PathBuf>,
+        /// Print each stage's wall time on stderr when the run ends (summed over input files).
+        #[arg(long)]
+        timings: bool,
     },
     /// Check a pipeline without running it (plans against the input's schema when given).
     Validate {
@@ -124,8 +130,17 @@ fn main() -> ExitCode {
             out,
             threads,
             format,
+            timings,
             ..
-        } => cmd_run(&registry, pipeline, &inputs, &sets, out, threads, format),
+        } => cmd_run(
+            &registry,
+            pipeline,
+            &inputs,
+            &sets,
+            out,
+            (threads, timings),
+            format,
+        ),
         Command::Validate {
             pipeline,
             input,
@@ -202,7 +217,7 @@ fn cmd_run(
     inputs: &[String],
     sets: &[String],
     out: PathBuf,
-    threads: Option<usize>,
+    (threads, timings): (Option<usize>, bool),
     format: Format,
 ) -> ExitCode {
     let sets = match parse_sets(sets) {
@@ -223,13 +238,13 @@ fn cmd_run(
         out,
         threads,
     };
-    let progress = progress::TerminalProgress::new();
+    let progress = progress::TerminalProgress::new(timings);
     match run(&req, registry, &progress) {
         Ok(report) => {
             progress.finish();
             let failed = report.failed_files();
             match format {
-                Format::Json => println!(
+                Format::Json => outln!(
                     "{}",
                     serde_json::to_string_pretty(&report.summary).unwrap_or_default()
                 ),

@@ -1,4 +1,5 @@
-//! Progress on stderr while stages run, only when stderr is a terminal.
+//! Progress on stderr while stages run, only when stderr is a terminal; with `--timings`, each
+//! stage's wall time on stderr at the end.
 
 use std::io::IsTerminal;
 use std::sync::Mutex;
@@ -11,10 +12,12 @@ use sagnac_engine::exec::Progress;
 pub struct TerminalProgress {
     bar: Option<ProgressBar>,
     running: Mutex<Vec<String>>,
+    /// With `--timings`: per stage id, total wall seconds and the number of runs.
+    timings: Option<Mutex<Vec<(String, f64, usize)>>>,
 }
 
 impl TerminalProgress {
-    pub fn new() -> Self {
+    pub fn new(timings: bool) -> Self {
         let bar = std::io::stderr().is_terminal().then(|| {
             let b = ProgressBar::new_spinner();
             b.set_style(
@@ -27,12 +30,22 @@ impl TerminalProgress {
         Self {
             bar,
             running: Mutex::new(Vec::new()),
+            timings: timings.then(|| Mutex::new(Vec::new())),
         }
     }
 
     pub fn finish(&self) {
         if let Some(b) = &self.bar {
             b.finish_and_clear();
+        }
+        if let Some(Ok(t)) = self.timings.as_ref().map(Mutex::lock) {
+            let mut rows = t.clone();
+            rows.sort_by(|a, b| b.1.total_cmp(&a.1));
+            let width = rows.iter().map(|r| r.0.len()).max().unwrap_or(5).max(5);
+            eprintln!("{:width$}  {:>9}  runs", "stage", "seconds");
+            for (id, secs, runs) in rows {
+                eprintln!("{id:width$}  {secs:9.3}  {runs}");
+            }
         }
     }
 
@@ -51,7 +64,16 @@ impl Progress for TerminalProgress {
         self.show();
     }
 
-    fn stage_finished(&self, stage: &str, _seconds: f64) {
+    fn stage_finished(&self, stage: &str, seconds: f64) {
+        if let Some(Ok(mut t)) = self.timings.as_ref().map(Mutex::lock) {
+            match t.iter_mut().find(|r| r.0 == stage) {
+                Some(r) => {
+                    r.1 += seconds;
+                    r.2 += 1;
+                }
+                None => t.push((stage.to_owned(), seconds, 1)),
+            }
+        }
         if let Ok(mut r) = self.running.lock()
             && let Some(i) = r.iter().position(|s| s == stage)
         {

@@ -1,5 +1,6 @@
 //! Text output: result tables with units, plans, and stage documentation.
 
+use crate::stdout::outln;
 use arrow::array::Array;
 use arrow::util::display::{ArrayFormatter, FormatOptions};
 use sagnac_engine::Table;
@@ -65,7 +66,7 @@ pub fn print_table(name: &str, table: &Table) {
                 .unwrap_or(0)
         })
         .collect();
-    println!("{name}");
+    outln!("{name}");
     let line = |cells: &[String]| {
         cells
             .iter()
@@ -74,11 +75,11 @@ pub fn print_table(name: &str, table: &Table) {
             .collect::<Vec<_>>()
             .join("  ")
     };
-    println!("  {}", line(&headers));
+    outln!("  {}", line(&headers));
     for r in &rows {
-        println!("  {}", line(r));
+        outln!("  {}", line(r));
     }
-    println!();
+    outln!();
 }
 
 /// The text report of a run.
@@ -91,9 +92,9 @@ pub fn print_text(report: &RunReport) {
                 .as_ref()
                 .map_or_else(String::new, |p| p.display().to_string());
             match &f.outcome {
-                Ok(_) => println!("== {name}: ok"),
+                Ok(_) => outln!("== {name}: ok"),
                 Err(e) => {
-                    println!("== {name}: FAILED");
+                    outln!("== {name}: FAILED");
                     eprintln!("error: {name}: {e}");
                     continue;
                 }
@@ -107,33 +108,33 @@ pub fn print_text(report: &RunReport) {
                 if table.num_rows() <= PRINT_MAX_ROWS {
                     print_table(name, table);
                 } else {
-                    println!("{name}: {} rows (in {name}.parquet)\n", table.num_rows());
+                    outln!("{name}: {} rows (in {name}.parquet)\n", table.num_rows());
                 }
             }
         }
     }
-    println!("results in {}", report.out_dir.display());
+    outln!("results in {}", report.out_dir.display());
 }
 
 /// What `validate` prints: each stage with its output columns.
 pub fn print_plan(planned: &PlannedPipeline) {
-    println!(
+    outln!(
         "pipeline {} is valid: {} stages",
         planned.config.source.path.display(),
         planned.stages.len()
     );
     for &i in &planned.graph.order {
         let st = &planned.stages[i];
-        println!("  {} ({})", st.id, st.kind);
+        outln!("  {} ({})", st.id, st.kind);
         for (port, schema) in st.plan.outputs.iter().enumerate() {
             let cols: Vec<String> = schema.fields().iter().map(|f| column_label(f)).collect();
             let rate =
                 sample_rate(schema).map_or_else(String::new, |r| format!(" @ {} Hz", fmt_g(r)));
-            println!("    .{}{rate}: {}", st.port_names[port], cols.join(", "));
+            outln!("    .{}{rate}: {}", st.port_names[port], cols.join(", "));
         }
     }
     let results: Vec<&str> = planned.results.iter().map(|r| r.name.as_str()).collect();
-    println!("  results: {}", results.join(", "));
+    outln!("  results: {}", results.join(", "));
 }
 
 pub fn print_stage_list(registry: &Registry) {
@@ -146,19 +147,19 @@ pub fn print_stage_list(registry: &Registry) {
         } else {
             format!("  [plugin {origin}]")
         };
-        println!("{:w$}  {}{tag}", d.kind, d.summary);
+        outln!("{:w$}  {}{tag}", d.kind, d.summary);
     }
-    println!("\n`sagnac stages TYPE` shows one stage's parameters, ports and an example.");
+    outln!("\n`sagnac stages TYPE` shows one stage's parameters, ports and an example.");
 }
 
 pub fn print_stage_doc(doc: &StageDoc, origin: &str) {
-    println!("{}: {}", doc.kind, doc.summary);
+    outln!("{}: {}", doc.kind, doc.summary);
     if origin != "built-in" {
-        println!("(plugin: {origin})");
+        outln!("(plugin: {origin})");
     }
-    println!("\nparameters:");
+    outln!("\nparameters:");
     if doc.params.is_empty() {
-        println!("  (none)");
+        outln!("  (none)");
     }
     for p in &doc.params {
         let default = p
@@ -169,23 +170,23 @@ pub fn print_stage_doc(doc: &StageDoc, origin: &str) {
             .unit
             .as_deref()
             .map_or_else(String::new, |u| format!(", unit {u}"));
-        println!("  {} ({}; {default}{unit})\n      {}", p.name, p.ty, p.doc);
+        outln!("  {} ({}; {default}{unit})\n      {}", p.name, p.ty, p.doc);
     }
-    println!("\ninputs:");
+    outln!("\ninputs:");
     if doc.inputs.is_empty() {
-        println!("  (none: a source stage)");
+        outln!("  (none: a source stage)");
     }
     let required = doc.inputs.len() - doc.optional_inputs.min(doc.inputs.len());
     for (i, p) in doc.inputs.iter().enumerate() {
         let opt = if i >= required { " (optional)" } else { "" };
-        println!("  {}{opt}: {}", p.name, p.doc);
+        outln!("  {}{opt}: {}", p.name, p.doc);
     }
-    println!("\noutputs:");
+    outln!("\noutputs:");
     if doc.outputs.is_empty() {
-        println!("  (none: a sink stage)");
+        outln!("  (none: a sink stage)");
     }
     for p in &doc.outputs {
-        println!("  {}: {}", p.name, p.doc);
+        outln!("  {}: {}", p.name, p.doc);
     }
-    println!("\nexample:\n{}", doc.example);
+    outln!("\nexample:\n{}", doc.example);
 }

@@ -210,21 +210,41 @@ fn five_hour_runs_over_sixteen_seeds_are_unbiased_and_covered() {
         100.0 * off_sd / N_TRUE,
         1e6 * worst_delay,
     );
-    // KNOWN FAILURE, issue 3 left open: the mean error is -6.5 % (SE 1.8 %) over 16 seeds with
-    // 1-s blocks, -4.5 % (SE 1.2 %) with all start offsets (whose reported sigma is then too
-    // small); the counter pattern of pitfall 12.2 still bends the fit. The criterion is
-    // enforced with SAGNAC_STRICT_BIAS=1; CI keeps the rest of the study (coverage, delay,
-    // the harmonic fit's effect) as a regression guard meanwhile.
-    let unbiased = mean.abs() <= 2.0 * se + 0.01 * N_TRUE;
-    if !unbiased {
-        eprintln!("KNOWN: bias criterion not met: mean error {mean} (SE {se}), limit 2 SE + 1 %");
-    }
-    if std::env::var_os("SAGNAC_STRICT_BIAS").is_some() {
-        assert!(unbiased, "bias {mean} (SE {se})");
-    }
+    // No detectable bias: within two standard errors of the mean plus 1 %. (Before Q was taken
+    // from the pulse weight and the fit started at 64 s, this was -6.5 % +- 1.8 %.)
     assert!(
-        outside.is_empty(),
+        mean.abs() <= 2.0 * se + 0.01 * N_TRUE,
+        "bias {mean} (SE {se}), limit 2 SE + 1 %"
+    );
+    // Coverage. With calibrated Gaussian errors a run falls outside its 3 sigma with
+    // probability 0.27 %: among 48 runs none does with probability 88 %, at most one with
+    // 99.2 %. "Every run inside" would fail one honest study in eight, so the test allows one
+    // (binomial, 0.8 % false alarm) and checks the calibration itself: the fraction inside
+    // 1 sigma within 3 binomial standard deviations of 68.3 %, and nothing beyond 4 sigma.
+    let z: Vec<f64> = errors
+        .iter()
+        .zip(&sigmas)
+        .map(|(e, s)| (e / s).abs())
+        .collect();
+    let k = z.len() as f64;
+    let inside1 = z.iter().filter(|&&v| v <= 1.0).count() as f64 / k;
+    let inside2 = z.iter().filter(|&&v| v <= 2.0).count() as f64 / k;
+    let worst_z = z.iter().copied().fold(0.0, f64::max);
+    eprintln!(
+        "coverage: {:.1} % inside 1 sigma, {:.1} % inside 2 sigma, worst |z| {worst_z:.2}; outside 3 sigma: {outside:?}",
+        100.0 * inside1,
+        100.0 * inside2
+    );
+    assert!(
+        outside.len() <= 1,
         "runs outside their 3 sigma: {outside:?}"
+    );
+    assert!(worst_z < 4.0, "a run at {worst_z:.2} sigma");
+    let p1 = 0.682_7;
+    let band = 3.0 * (p1 * (1.0 - p1) / k).sqrt();
+    assert!(
+        (inside1 - p1).abs() <= band,
+        "{inside1} of the runs inside 1 sigma, expected {p1} +- {band}"
     );
     assert!(worst_delay < 1e-5, "delay error {worst_delay} s");
     // The method matters: without the harmonic fit the rotation lines reach the Allan

@@ -219,3 +219,55 @@ fn stage_docs_are_listed() {
         o.stdout
     );
 }
+
+#[test]
+fn timings_list_every_stage_on_stderr() {
+    let dir = tempfile::tempdir().unwrap();
+    simulated_recording(dir.path(), "rec.parquet", &["duration_s=600"]);
+    let o = sagnac(
+        dir.path(),
+        &[
+            "run",
+            &recipe(),
+            "-i",
+            "rec.parquet",
+            "-o",
+            "out",
+            "--timings",
+        ],
+    );
+    assert_eq!(o.code, 0, "{}", o.stderr);
+    assert!(
+        o.stderr.contains("stage") && o.stderr.contains("seconds"),
+        "{}",
+        o.stderr
+    );
+    for stage in ["raw", "rate", "avg", "adev", "fit"] {
+        assert!(
+            o.stderr
+                .lines()
+                .any(|l| l.split_whitespace().next() == Some(stage)),
+            "no timing for `{stage}`: {}",
+            o.stderr
+        );
+    }
+    assert!(!o.stdout.contains("seconds"), "timings go to stderr only");
+}
+
+/// A reader that goes away (`sagnac stages | head -1`) ends the output quietly, not in a panic.
+#[test]
+fn a_closed_pipe_on_stdout_is_not_a_panic() {
+    use std::process::{Command, Stdio};
+    let mut child = Command::new(env!("CARGO_BIN_EXE_sagnac"))
+        .args(["stages", "simulate"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Close the read end before the child writes its (long) documentation.
+    drop(child.stdout.take());
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert_eq!(out.status.code(), Some(0), "{stderr}");
+}

@@ -101,6 +101,11 @@ pub struct FitOptions {
     /// exact NNLS. Without the gate a term that is truly 0 is clamped half the time and positive
     /// the other half, which biases `A_-1` low (about -4 % for white noise, 5 h at 1 s).
     pub min_z_extra: f64,
+    /// Coefficients held at a known value instead of fitted (fit units), e.g. `A_-2 = w^2 / 4`
+    /// for a pulse counter of weight `w` (quantisation `Q = w / sqrt(12)`). A fixed term enters
+    /// the model, the weights and the floor like a fitted one but is not estimated: it has no
+    /// variance and spends no degree of freedom.
+    pub fixed: [Option<f64>; 5],
 }
 
 impl Default for FitOptions {
@@ -114,6 +119,7 @@ impl Default for FitOptions {
             max_iterations: 100,
             tol: 1e-9,
             min_z_extra: 2.0,
+            fixed: [None; 5],
         }
     }
 }
@@ -424,6 +430,60 @@ pub(crate) fn nnls_subsets(
     best
 }
 
+/// NNLS of the free terms with the `fixed` ones held at their values: the fixed part of the
+/// model is moved to the left-hand side, solved for the rest, and put back (marked active).
+fn solve_with_fixed(
+    taus: &[f64],
+    y: &[f64],
+    w: &[f64],
+    allowed: &[bool; 5],
+    fixed: &[Option<f64>; 5],
+) -> Option<NnlsSolution> {
+    if fixed.iter().all(Option::is_none) {
+        return nnls_subsets(taus, y, w, allowed);
+    }
+    let known: [f64; 5] = std::array::from_fn(|j| fixed[j].unwrap_or(0.0));
+    let free: [bool; 5] = std::array::from_fn(|j| allowed[j] && fixed[j].is_none());
+    let mut sol = if free.iter().any(|&f| f) {
+        let y_free: Vec<f64> = taus
+            .iter()
+            .zip(y)
+            .map(|(&t, &v)| v - model_avar(&known, t))
+            .collect();
+        // Every free subset may go negative (the fixed part alone over-explains the data):
+        // then the free terms are all zero.
+        nnls_subsets(taus, &y_free, w, &free).unwrap_or(NnlsSolution {
+            coeffs: [0.0; 5],
+            active: [false; 5],
+            wsse: 0.0,
+        })
+    } else {
+        NnlsSolution {
+            coeffs: [0.0; 5],
+            active: [false; 5],
+            wsse: 0.0,
+        }
+    };
+    for (j, f) in fixed.iter().enumerate() {
+        if let Some(v) = *f {
+            sol.coeffs[j] = v;
+            sol.active[j] = v > 0.0;
+        }
+    }
+    sol.wsse = (0..taus.len())
+        .map(|i| {
+            let r = y[i] - model_avar(&sol.coeffs, taus[i]);
+            w[i] * r * r
+        })
+        .sum();
+    Some(sol)
+}
+
+/// The terms a fit estimates: active and not fixed.
+fn estimated(active: &[bool; 5], fixed: &[Option<f64>; 5]) -> [bool; 5] {
+    std::array::from_fn(|j| active[j] && fixed[j].is_none())
+}
+
 /// Linear map `B = (X^T W X)^-1 X^T W` (k x n) of the subset `terms` (raw, un-normalised units).
 fn estimator_map(taus: &[f64], w: &[f64], terms: &[bool; 5]) -> Option<(DMatrix<f64>, Vec<usize>)> {
     let sw: Vec<f64> = w.iter().map(|v| v.sqrt()).collect();
@@ -629,6 +689,16 @@ fn validate(
     if !opts.terms.iter().any(|&t| t) {
         return Err(FitError::NoTermsAllowed);
     }
+    for (j, f) in opts.fixed.iter().enumerate() {
+        if let Some(v) = *f
+            && !(v.is_finite() && v >= 0.0)
+        {
+            return Err(FitError::InvalidInput(format!(
+                "fixed coefficient A_{} must be finite and >= 0, got {v}",
+                POWERS[j]
+            )));
+        }
+    }
     if opts.min_z_extra.is_nan() || opts.min_z_extra < 0.0 {
         return Err(FitError::InvalidInput("min_z_extra must be >= 0".into()));
     }
@@ -766,7 +836,8 @@ fn iterate_fit(
     let mut iterations = 0;
     if opts.weighting == Weighting::Unweighted {
         let w = vec![1.0; n];
-        let sol = nnls_subsets(t, y, &w, allowed).ok_or(FitError::AllSubsetsInfeasible)?;
+        let sol = solve_with_fixed(t, y, &w, allowed, &opts.fixed)
+            .ok_or(FitError::AllSubsetsInfeasible)?;
         let vstat = stat_vars(spec, &sol.coeffs, t, y);
         let (floor, extra) = floor_variances(opts.quantisation_floor, &sol.coeffs, t, y, &vstat);
         return Ok(Converged {
@@ -791,7 +862,8 @@ fn iterate_fit(
         };
         (floor, extra) = floor_variances(mode, &sol.coeffs, t, y, &vstat);
         let w: Vec<f64> = (0..n).map(|i| 1.0 / (vstat[i] + extra[i])).collect();
-        let new = nnls_subsets(t, y, &w, allowed).ok_or(FitError::AllSubsetsInfeasible)?;
+        let new = solve_with_fixed(t, y, &w, allowed, &opts.fixed)
+            .ok_or(FitError::AllSubsetsInfeasible)?;
         iterations += 1;
         let dc = (0..5).all(|j| {
             (new.coeffs[j] - sol.coeffs[j]).abs()
@@ -837,7 +909,11 @@ pub fn fit_allan(
     let idx: Vec<usize> = (0..taus.len())
         .filter(|&i| taus[i] >= opts.tau_min && taus[i] <= tau_max)
         .collect();
-    let needed = opts.terms.iter().filter(|&&t| t).count().max(2);
+    // Points needed: one per estimated term (fixed ones cost none), and two at least.
+    let needed = (0..5)
+        .filter(|&j| opts.terms[j] && opts.fixed[j].is_none())
+        .count()
+        .max(2);
     if idx.len() < needed {
         return Err(FitError::TooFewPoints {
             in_range: idx.len(),
@@ -851,7 +927,7 @@ pub fn fit_allan(
     let y: Vec<f64> = idx.iter().map(|&i| avar[i]).collect();
     let n = t.len();
     let spec = SpectralCov::new(&m, n_samples, tau0);
-    let mut allowed = opts.terms;
+    let mut allowed: [bool; 5] = std::array::from_fn(|j| opts.terms[j] || opts.fixed[j].is_some());
 
     // Robust first pass: Lv et al. weights (N/m - 1)/sigma_hat^4 (biased, only a start).
     let ypos = y
@@ -867,7 +943,8 @@ pub fn fit_allan(
             edf / (yi * yi)
         })
         .collect();
-    let mut start = nnls_subsets(&t, &y, &w0, &allowed).ok_or(FitError::AllSubsetsInfeasible)?;
+    let mut start = solve_with_fixed(&t, &y, &w0, &allowed, &opts.fixed)
+        .ok_or(FitError::AllSubsetsInfeasible)?;
     let mut pruned = [false; 5];
     let mut iterations = 1;
     loop {
@@ -882,7 +959,7 @@ pub fn fit_allan(
             Some((&bm * &ctot * bm.transpose(), cols))
         };
         let mut cov = [[0.0; 5]; 5];
-        if let Some((cm, cols)) = sandwich(&cv.sol.active) {
+        if let Some((cm, cols)) = sandwich(&estimated(&cv.sol.active, &opts.fixed)) {
             for (a, &ja) in cols.iter().enumerate() {
                 for (b, &jb) in cols.iter().enumerate() {
                     cov[ja][jb] = cm[(a, b)];
@@ -898,13 +975,14 @@ pub fn fit_allan(
         if let Some((j, _)) = weakest {
             allowed[j] = false;
             pruned[j] = true;
-            start = nnls_subsets(&t, &y, &cv.w, &allowed).ok_or(FitError::AllSubsetsInfeasible)?;
+            start = solve_with_fixed(&t, &y, &cv.w, &allowed, &opts.fixed)
+                .ok_or(FitError::AllSubsetsInfeasible)?;
             continue;
         }
         let mut free_var = [0.0; 5];
         for j in 0..5 {
-            if opts.terms[j] && !cv.sol.active[j] {
-                let mut terms = cv.sol.active;
+            if opts.terms[j] && !cv.sol.active[j] && opts.fixed[j].is_none() {
+                let mut terms = estimated(&cv.sol.active, &opts.fixed);
                 terms[j] = true;
                 free_var[j] = f64::INFINITY;
                 if terms.iter().filter(|&&x| x).count() <= n
@@ -921,12 +999,15 @@ pub fn fit_allan(
                 cv.w[i] * r * r
             })
             .sum();
-        let n_active = cv.sol.active.iter().filter(|&&x| x).count();
+        let n_active = estimated(&cv.sol.active, &opts.fixed)
+            .iter()
+            .filter(|&&x| x)
+            .count();
         return Ok(AllanFit {
             coeffs: cv.sol.coeffs,
             cov,
             active: cv.sol.active,
-            allowed: opts.terms,
+            allowed: std::array::from_fn(|j| opts.terms[j] || opts.fixed[j].is_some()),
             pruned,
             free_var,
             chi2,
@@ -1376,6 +1457,67 @@ mod tests {
     fn mc20_counter_rate_biased() {
         let st = run_mc(200..220, 0.00033, COUNTER, &FitOptions::default());
         check_mc(&st, false, None);
+    }
+
+    /// A fixed coefficient is returned as given, the others are recovered exactly around it,
+    /// and it spends no degree of freedom and has no variance.
+    #[test]
+    fn a_fixed_coefficient_is_held_and_costs_no_freedom() {
+        let (taus, ms) = log_taus(25, 1.0, 2000.0);
+        let truth = [0.25, 3.6e-3, 1e-5, 0.0, 0.0];
+        let av: Vec<f64> = taus.iter().map(|&t| model_avar(&truth, t)).collect();
+        let base = FitOptions {
+            terms: [true, true, true, false, false],
+            tau_max: Some(f64::INFINITY),
+            min_z_extra: 0.0,
+            ..FitOptions::default()
+        };
+        let free = fit_allan(&taus, &ms, &av, 40_000, 1.0, &base).unwrap();
+        let held = FitOptions {
+            fixed: [Some(0.25), None, None, None, None],
+            ..base.clone()
+        };
+        let fit = fit_allan(&taus, &ms, &av, 40_000, 1.0, &held).unwrap();
+        assert_eq!(fit.coeffs[0], 0.25);
+        for (got, want) in fit.coeffs.iter().zip(&truth).take(3).skip(1) {
+            assert!((got / want - 1.0).abs() < 1e-9, "{:?}", fit.coeffs);
+        }
+        assert_eq!(fit.cov[0], [0.0; 5]);
+        assert_eq!(fit.dof, free.dof + 1);
+        let nt = noise_terms(&fit, 1.0);
+        assert!((nt.q - (0.25f64 / 3.0).sqrt()).abs() < 1e-12 && nt.q_err == 0.0);
+        // Held at a wrong value, the free terms absorb what they can: not the truth.
+        let wrong = FitOptions {
+            fixed: [Some(0.3), None, None, None, None],
+            ..base.clone()
+        };
+        let off = fit_allan(&taus, &ms, &av, 40_000, 1.0, &wrong).unwrap();
+        assert_eq!(off.coeffs[0], 0.3);
+        assert!((off.coeffs[1] / truth[1] - 1.0).abs() > 1e-3);
+        // Only a term may be fixed that can be fitted; a bad value is an error.
+        let bad = FitOptions {
+            fixed: [Some(f64::NAN), None, None, None, None],
+            ..base
+        };
+        assert!(matches!(
+            fit_allan(&taus, &ms, &av, 40_000, 1.0, &bad),
+            Err(FitError::InvalidInput(_))
+        ));
+    }
+
+    /// The rate-biased case with the counter's own quantisation: Q held at `w / sqrt(12)` (the
+    /// counter here has `s = 1`, uniform errors) and the fit from 64 s, where the counter's
+    /// pattern has decayed: unbiased and covered over 20 seeds.
+    #[test]
+    fn mc20_counter_rate_biased_known_q() {
+        let opts = FitOptions {
+            terms: [true, true, true, false, false],
+            tau_min: 64.0,
+            fixed: [Some(3.0 / 12.0), None, None, None, None],
+            ..FitOptions::default()
+        };
+        let st = run_mc(300..320, 0.00033, COUNTER, &opts);
+        check_mc(&st, false, Some(1.0 / 12f64.sqrt()));
     }
 
     type Case<'a> = (&'a str, f64, Quant, &'a FitOptions, Option<f64>, bool);

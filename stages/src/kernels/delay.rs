@@ -275,14 +275,15 @@ pub fn secant_regressor(
 /// `c` plus a delay step, so it never shows in the residuals, yet it moves `tau` by up to a
 /// quantum over the rate step. Its size is the quantisation noise seen while moving (where the
 /// same errors are scrambled every sample): `sigma_q^2`, the variance of the residuals on
-/// moving rows after removing their `block`-row means. Rows belong to one frozen stretch while
+/// moving rows after removing their `block`-row means (`residuals` per row, NaN for rows the
+/// fit did not use). Rows belong to one frozen stretch while
 /// the table angle stays within `quantum_deg` of the stretch's first row. With `a_k` the
 /// influence of row `k` on `tau` (weight times the `tau` row of `(X^T W X)^-1 x_k`), a
 /// stretch adds `sigma_q^2 ((sum a)^2 - sum a^2)` (the white part is in the sandwich already).
 /// Returns `(variance, sigma_q)`.
 pub fn frozen_quantisation_variance(
     table: &[f64],
-    fit: &RobustFit,
+    residuals: &[f64],
     influence: &[f64],
     quantum_deg: f64,
     block: usize,
@@ -306,14 +307,16 @@ pub fn frozen_quantisation_variance(
     let block = block.max(2);
     let (mut ss, mut count) = (0.0, 0usize);
     for b0 in (0..n).step_by(block) {
-        let rows: Vec<usize> = (b0..(b0 + block).min(n)).filter(|&k| !frozen[k]).collect();
+        let rows: Vec<usize> = (b0..(b0 + block).min(n))
+            .filter(|&k| !frozen[k] && !residuals[k].is_nan())
+            .collect();
         if rows.len() < 2 {
             continue;
         }
-        let mean = rows.iter().map(|&k| fit.residuals[k]).sum::<f64>() / rows.len() as f64;
+        let mean = rows.iter().map(|&k| residuals[k]).sum::<f64>() / rows.len() as f64;
         ss += rows
             .iter()
-            .map(|&k| (fit.residuals[k] - mean).powi(2))
+            .map(|&k| (residuals[k] - mean).powi(2))
             .sum::<f64>();
         count += rows.len() - 1;
     }
@@ -388,6 +391,66 @@ pub fn highpass_transpose(a: &[f64], half: usize, out: &mut Vec<f64>) {
     }));
 }
 
+/// Relative size below which a high-passed regressor row carries no information worth a
+/// row in the fit (see [`informative_rows`]).
+const NEGLIGIBLE: f64 = 1e-3;
+
+/// The rows of a high-passed fit that carry information, as sorted row indices.
+///
+/// After the running-mean high-pass every regressor is zero where the table turns at constant
+/// rate (a constant or a straight line in time is its own running mean), up to encoder noise
+/// and rate ripple; only rate changes, gaps and the record's ends leave anything. A row whose
+/// every regressor is below `NEGLIGIBLE` of that regressor's largest magnitude adds at most
+/// `NEGLIGIBLE^2` of the information of a row that matters, so the fit runs on the rows within
+/// `half` of an informative one (the neighbourhood keeps the residual scale and the score
+/// blocks of the sandwich honest) and its cost follows the rate changes, not the record length.
+pub fn informative_rows(columns: &[&[f64]], half: usize) -> Vec<usize> {
+    let n = columns.first().map_or(0, |c| c.len());
+    let limits: Vec<f64> = columns
+        .iter()
+        .map(|c| NEGLIGIBLE * c.iter().fold(0.0f64, |m, v| m.max(v.abs())))
+        .collect();
+    let marked: Vec<bool> = (0..n)
+        .map(|k| {
+            columns
+                .iter()
+                .zip(&limits)
+                .any(|(c, &lim)| lim > 0.0 && c[k].abs() > lim)
+        })
+        .collect();
+    // Dilate by `half` rows both ways: a forward and a backward sweep.
+    let mut keep = vec![false; n];
+    let mut last: Option<usize> = None;
+    for k in 0..n {
+        if marked[k] {
+            last = Some(k);
+        }
+        keep[k] = last.is_some_and(|l| k - l <= half);
+    }
+    let mut next: Option<usize> = None;
+    for k in (0..n).rev() {
+        if marked[k] {
+            next = Some(k);
+        }
+        keep[k] |= next.is_some_and(|x| x - k <= half);
+    }
+    (0..n).filter(|&k| keep[k]).collect()
+}
+
+/// The runs of consecutive indices in the sorted `rows`, each widened by `reach` on both sides
+/// (clamped to `0..n`) and merged where they touch, as half-open ranges.
+fn widened_runs(rows: &[usize], reach: usize, n: usize) -> Vec<(usize, usize)> {
+    let mut out: Vec<(usize, usize)> = Vec::new();
+    for &k in rows {
+        let (a, b) = (k.saturating_sub(reach), (k + reach + 1).min(n));
+        match out.last_mut() {
+            Some(last) if a <= last.1 => last.1 = last.1.max(b),
+            _ => out.push((a, b)),
+        }
+    }
+    out
+}
+
 /// Estimates the delay.
 ///
 /// Over a long record the angle difference wanders by arcseconds (bias instability, rate
@@ -400,7 +463,8 @@ pub fn highpass_transpose(a: &[f64], half: usize, out: &mut Vec<f64>) {
 /// `highpass_rows = 0` fits the unfiltered model.
 ///
 /// Steps: a first fit with the smoothed rate `smooth_rate` as regressor (gap corrected), then
-/// two refits with the exact [`secant_regressor`] at the current estimate. The standard error
+/// two refits with the exact [`secant_regressor`] at the current estimate, all on the
+/// [`informative_rows`] of the filtered design. The standard error
 /// is the sandwich one (Bartlett reach at least the filter's span) plus
 /// [`frozen_quantisation_variance`] (rows frozen within `quantum_deg`, the quantum of the
 /// angle comparison, e.g. the pulse weight). `c, kappa, b` and the residuals are then those of
@@ -418,6 +482,33 @@ pub fn estimate_delay(
     quantum_deg: f64,
     highpass_rows: usize,
     opts: &RobustOptions,
+) -> Result<(DelayFit, f64), FitError> {
+    estimate_delay_on(
+        time,
+        d,
+        table,
+        (smooth_rate, local_rate),
+        dt,
+        quantum_deg,
+        highpass_rows,
+        opts,
+        false,
+    )
+}
+
+/// [`estimate_delay`], on every row when `every_row` (the reference its row selection is
+/// tested against).
+#[allow(clippy::too_many_arguments)]
+fn estimate_delay_on(
+    time: &[f64],
+    d: &[f64],
+    table: &[f64],
+    (smooth_rate, local_rate): (&[f64], &[f64]),
+    dt: f64,
+    quantum_deg: f64,
+    highpass_rows: usize,
+    opts: &RobustOptions,
+    every_row: bool,
 ) -> Result<(DelayFit, f64), FitError> {
     let n = d.len();
     let h = highpass_rows;
@@ -453,23 +544,60 @@ pub fn estimate_delay(
     let mut x = Vec::new();
     delay_regressor(time, smooth_rate, dt, &mut x);
     let mut x_f = filter(&x);
-    let mut fit = robust_fit(&d_f, p, |k, o| row(&x_f, k, o), &opts)?;
+    // The fit's rows: all of them unfiltered, the informative ones after the high-pass.
+    let rows: Vec<usize> = if h == 0 || every_row {
+        (0..n).collect()
+    } else {
+        informative_rows(&[&x_f, &theta_f, &t_f], h)
+    };
+    let y: Vec<f64> = rows.iter().map(|&k| d_f[k]).collect();
+    let mut fit = robust_fit(&y, p, |i, o| row(&x_f, rows[i], o), &opts)?;
+    // The refits need the filtered secant only on the fit's rows: compute it on their runs,
+    // widened by the filter's reach (plus the interpolation's neighbour) so every window is whole.
+    let spans = if h == 0 || every_row {
+        vec![(0, n)]
+    } else {
+        widened_runs(&rows, h + 2, n)
+    };
+    let (mut xs, mut xs_f) = (Vec::new(), Vec::new());
     for _ in 0..2 {
-        secant_regressor(time, table, local_rate, fit.coef[p - 1], dt, &mut x);
-        x_f = filter(&x);
+        let guess = fit.coef[p - 1];
+        for &(a, b) in &spans {
+            secant_regressor(
+                &time[a..b],
+                &table[a..b],
+                &local_rate[a..b],
+                guess,
+                dt,
+                &mut xs,
+            );
+            if h == 0 {
+                x_f[a..b].copy_from_slice(&xs);
+            } else {
+                highpass(&xs, h, &mut xs_f);
+                x_f[a..b].copy_from_slice(&xs_f);
+            }
+        }
         // The regressor changes by a fraction of a percent: start from the last weights.
-        fit = robust_fit_from(&d_f, p, |k, o| row(&x_f, k, o), &opts, Some(&fit.weights))?;
+        fit = robust_fit_from(
+            &y,
+            p,
+            |i, o| row(&x_f, rows[i], o),
+            &opts,
+            Some(&fit.weights),
+        )?;
     }
     let tau = fit.coef[p - 1];
     // Influence of each raw row on tau, for the frozen-quantisation term.
     let b = &fit.bread[(p - 1) * p..p * p];
     let mut xk = vec![0.0; p];
-    let influence_f: Vec<f64> = (0..n)
-        .map(|k| {
-            row(&x_f, k, &mut xk);
-            fit.weights[k] * xk.iter().zip(b).map(|(u, v)| u * v).sum::<f64>()
-        })
-        .collect();
+    let mut influence_f = vec![0.0; n];
+    let mut residuals = vec![f64::NAN; n];
+    for (i, &k) in rows.iter().enumerate() {
+        row(&x_f, k, &mut xk);
+        influence_f[k] = fit.weights[i] * xk.iter().zip(b).map(|(u, v)| u * v).sum::<f64>();
+        residuals[k] = fit.residuals[i];
+    }
     let mut influence = Vec::new();
     if h == 0 {
         influence = influence_f;
@@ -478,7 +606,7 @@ pub fn estimate_delay(
     }
     let block = (1.0 / dt).round() as usize;
     let (extra, sigma_q) =
-        frozen_quantisation_variance(table, &fit, &influence, quantum_deg, block);
+        frozen_quantisation_variance(table, &residuals, &influence, quantum_deg, block);
     let se = fit.std_err(p - 1);
     let mut global = fixed_delay(time, d, table, local_rate, dt, tau, &opts)?;
     global.delay_std_s = Some((se * se + extra).sqrt());
@@ -486,7 +614,13 @@ pub fn estimate_delay(
     Ok((global, sigma_q))
 }
 
-/// Fits `c, kappa, b` with the delay fixed at `tau` (the exact secant regressor).
+/// Rows a fit of the slow terms `c, kappa, b` needs at most: they are set by the whole record's
+/// span, not by its sampling, and every `n / FIT_ROWS`-th row determines them as well (to
+/// `sqrt(stride)` of their statistical error, far below anything reported).
+const FIT_ROWS: usize = 100_000;
+
+/// Fits `c, kappa, b` with the delay fixed at `tau` (the exact secant regressor), on every
+/// `ceil(n / FIT_ROWS)`-th row.
 pub fn fixed_delay(
     time: &[f64],
     d: &[f64],
@@ -498,18 +632,42 @@ pub fn fixed_delay(
 ) -> Result<DelayFit, FitError> {
     let mut x = Vec::new();
     secant_regressor(time, table, local_rate, tau, dt, &mut x);
-    fit_delay(time, d, table, &x, Some(tau), opts)
+    let stride = d.len().div_ceil(FIT_ROWS).max(1);
+    if stride == 1 {
+        return fit_delay(time, d, table, &x, Some(tau), opts);
+    }
+    let pick = |v: &[f64]| -> Vec<f64> { v.iter().step_by(stride).copied().collect() };
+    let opts = RobustOptions {
+        block_rows: opts.block_rows.div_ceil(stride).max(1),
+        ..*opts
+    };
+    fit_delay(
+        &pick(time),
+        &pick(d),
+        &pick(table),
+        &pick(&x),
+        Some(tau),
+        &opts,
+    )
 }
 
 /// How much the table rate changes beyond what the linear terms absorb: the rms residual of
 /// `rate` regressed (OLS) on `1, theta - theta_0, t - t_0`, deg/s. Zero at constant rate;
 /// this is the signal that makes `tau` observable.
+///
+/// An rms needs no row-by-row fit: it is taken on every `ceil(n / RMS_ROWS)`-th row (at
+/// 200 Hz and 5 h, every 9th, 45 ms apart, which still samples a 2 s spin-up 44 times).
 pub fn rate_change_rms(time: &[f64], table: &[f64], rate: &[f64]) -> Result<f64, FitError> {
+    const RMS_ROWS: usize = 400_000;
+    let stride = rate.len().div_ceil(RMS_ROWS).max(1);
+    let rows: Vec<usize> = (0..rate.len()).step_by(stride).collect();
+    let y: Vec<f64> = rows.iter().map(|&k| rate[k]).collect();
     let (t0, th0) = (time[0], table[0]);
     let fit = robust_fit(
-        rate,
+        &y,
         3,
-        |k, x| {
+        |i, x| {
+            let k = rows[i];
             x[0] = 1.0;
             x[1] = table[k] - th0;
             x[2] = time[k] - t0;
@@ -850,6 +1008,87 @@ mod tests {
         let lhs: f64 = fta.iter().zip(&y).map(|(u, v)| u * v).sum();
         let rhs: f64 = a.iter().zip(&fy).map(|(u, v)| u * v).sum();
         assert!((lhs - rhs).abs() < 1e-10, "{lhs} vs {rhs}");
+    }
+
+    #[test]
+    fn informative_rows_are_the_changes_and_their_neighbourhood() {
+        let n = 1000;
+        let mut a = vec![0.0; n];
+        let mut b = vec![0.0; n];
+        a[300..310].fill(2.0);
+        a[600] = 1e-3; // 5e-4 of the largest value: negligible
+        b[990] = -4.0;
+        let rows = informative_rows(&[&a, &b], 20);
+        let want: Vec<usize> = (280..330).chain(970..1000).collect();
+        assert_eq!(rows, want);
+        assert!(informative_rows(&[&[0.0; 5]], 2).is_empty());
+        assert_eq!(widened_runs(&want, 5, n), vec![(275, 335), (965, 1000)]);
+    }
+
+    /// The fit on the informative rows against the same fit on every row: a spin-up, then
+    /// two minutes at constant rate with rate ripple and angle noise everywhere.
+    #[test]
+    fn the_fit_on_informative_rows_matches_the_fit_on_every_row() {
+        let fs = 200.0;
+        let dt = 1.0 / fs;
+        let tau = 1e-3;
+        let angle = |t: f64| {
+            let steady = if t < 2.0 {
+                0.0
+            } else if t < 4.0 {
+                15.0 * (t - 2.0).powi(2)
+            } else {
+                60.0 + 60.0 * (t - 4.0)
+            };
+            steady + 1e-3 * (t * 1.047).sin()
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let time: Vec<f64> = (1..=(130 * 200)).map(|k| f64::from(k) * dt).collect();
+        let table: Vec<f64> = time
+            .iter()
+            .map(|&t| angle(t - tau) + 1e-4 * (rng.random::<f64>() - 0.5))
+            .collect();
+        let inc: Vec<f64> = time
+            .iter()
+            .map(|&t| angle(t) - angle(t - dt) + 2e-4 * (rng.random::<f64>() - 0.5))
+            .collect();
+        let (mut rate, mut local, mut d) = (Vec::new(), Vec::new(), Vec::new());
+        central_rate(&time, &table, 20, &mut rate);
+        central_rate(&time, &table, 1, &mut local);
+        angle_difference(&time, &inc, &table, &local, dt, &mut d);
+        let fit = |every: bool| {
+            estimate_delay_on(
+                &time,
+                &d,
+                &table,
+                (&rate, &local),
+                dt,
+                1e-4,
+                400,
+                &delay_fit_options(fs),
+                every,
+            )
+            .unwrap()
+            .0
+        };
+        let (some, all) = (fit(false), fit(true));
+        let se = all.delay_std_s.unwrap();
+        assert!(
+            (some.delay_s - tau).abs() < 4.0 * se,
+            "{} +- {se}",
+            some.delay_s
+        );
+        // The rows left out carry noise, not information on tau; they still shift the robust
+        // scale and so the Huber weights a little: the two estimates differ by a small part
+        // of the standard error (on the 5 h simulation by less than 0.001 of it).
+        assert!(
+            (some.delay_s - all.delay_s).abs() < 0.25 * se,
+            "{} vs {} (SE {se})",
+            some.delay_s,
+            all.delay_s
+        );
+        let se_some = some.delay_std_s.unwrap();
+        assert!((se_some / se - 1.0).abs() < 0.05, "SE {se_some} vs {se}");
     }
 
     #[test]

@@ -1,6 +1,7 @@
 //! `allan`: overlapping Allan deviation of rate columns or of angle (phase) columns, with
 //! chi-square confidence bounds from the equivalent degrees of freedom.
 
+use std::collections::HashMap;
 use std::sync::Arc;
 
 use arrow::array::{ArrayRef, StringArray, UInt64Array};
@@ -18,6 +19,7 @@ use crate::columns::{numeric_columns, unit_in};
 use crate::kernels::allan::{
     TauGrid, averaging_factors, confidence_interval, edf_greenhall, oadev_at, phase_from_rate,
 };
+use crate::noise::allan_fit::QUANTUM_KEY_PREFIX;
 use crate::units::{Kind, Unit};
 
 /// One output row: channel, point, lower and upper bound.
@@ -168,15 +170,27 @@ pub struct Allan {
 
 /// The output schema of `allan` for a deviation unit (shared with stages that read it).
 pub fn allan_schema(unit: Option<&str>) -> SchemaRef {
-    Arc::new(Schema::new(vec![
-        Field::new("channel", DataType::Utf8, false),
-        field("tau", DataType::Float64, Some("s")),
-        Field::new("m", DataType::UInt64, false),
-        Field::new("n", DataType::UInt64, false),
-        field("adev", DataType::Float64, unit),
-        field("adev_lo", DataType::Float64, unit),
-        field("adev_hi", DataType::Float64, unit),
-    ]))
+    allan_schema_with(unit, HashMap::new())
+}
+
+/// [`allan_schema`] with schema metadata (the channels' quanta, for `allan_fit`).
+pub fn allan_schema_with<S: std::hash::BuildHasher>(
+    unit: Option<&str>,
+    metadata: HashMap<String, String, S>,
+) -> SchemaRef {
+    let metadata: HashMap<String, String> = metadata.into_iter().collect();
+    Arc::new(Schema::new_with_metadata(
+        vec![
+            Field::new("channel", DataType::Utf8, false),
+            field("tau", DataType::Float64, Some("s")),
+            Field::new("m", DataType::UInt64, false),
+            Field::new("n", DataType::UInt64, false),
+            field("adev", DataType::Float64, unit),
+            field("adev_lo", DataType::Float64, unit),
+            field("adev_hi", DataType::Float64, unit),
+        ],
+        metadata,
+    ))
 }
 
 impl Allan {
@@ -235,6 +249,20 @@ impl Allan {
 }
 
 impl Allan {
+    /// The output schema, carrying the analysed channels' quanta from the input's metadata.
+    fn output_schema(&self, input: &Schema, unit: Option<&str>) -> SchemaRef {
+        let metadata: HashMap<String, String> = self
+            .params
+            .columns
+            .iter()
+            .filter_map(|c| {
+                let key = format!("{QUANTUM_KEY_PREFIX}{c}");
+                input.metadata().get(&key).map(|v| (key, v.clone()))
+            })
+            .collect();
+        allan_schema_with(unit, metadata)
+    }
+
     /// Averaging factors of the grid, in samples of `tau0`; with `base_s`, the grid is laid
     /// out in units of `base_s` and scaled back to samples.
     fn factors(&self, n_phase: usize, tau0: f64) -> Result<Vec<usize>, String> {
@@ -257,12 +285,14 @@ impl Allan {
 impl Stage for Allan {
     fn plan(&self, inputs: &[SchemaRef]) -> Result<StagePlan, PlanError> {
         let (unit, _, _) = self.resolve(&inputs[0])?;
-        Ok(StagePlan::new(vec![allan_schema(unit.as_deref())])
-            .needs(vec![Needs::Columns {
-                columns: self.params.columns.clone(),
-                passthrough: false,
-            }])
-            .whole_series())
+        Ok(
+            StagePlan::new(vec![self.output_schema(&inputs[0], unit.as_deref())])
+                .needs(vec![Needs::Columns {
+                    columns: self.params.columns.clone(),
+                    passthrough: false,
+                }])
+                .whole_series(),
+        )
     }
 
     fn run(&self, inputs: &[Table], ctx: &ExecCtx) -> Result<Vec<Table>, StageError> {
@@ -324,7 +354,7 @@ impl Stage for Allan {
             f64_array(rows.iter().map(|r| r.3).collect()),
         ];
         Ok(vec![Table::from_columns(
-            allan_schema(unit.as_deref()),
+            self.output_schema(input.schema(), unit.as_deref()),
             &columns,
             ctx.batch_rows,
         )?])

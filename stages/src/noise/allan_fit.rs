@@ -52,6 +52,30 @@ pub struct AllanFitParams {
     pub quantisation_floor: FloorParam,
     #[serde(default = "default_significance")]
     pub significance: f64,
+    #[serde(default = "default_quantisation")]
+    pub quantisation: QuantisationParam,
+}
+
+/// `quantisation`: `"fit"`, `"pulse_weight"` or a known Q in arcsec.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(untagged)]
+pub enum QuantisationParam {
+    Named(String),
+    Known(f64),
+}
+
+fn default_quantisation() -> QuantisationParam {
+    QuantisationParam::Named("fit".into())
+}
+
+/// How the quantisation term is obtained.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Quantisation {
+    Fit,
+    /// `Q = w / sqrt(12)` from each channel's pulse weight `w` (schema metadata).
+    PulseWeight,
+    /// Q in arcsec.
+    Known(f64),
 }
 
 fn default_terms() -> Vec<String> {
@@ -84,6 +108,13 @@ pub fn factory() -> TypedFactory<AllanFitParams> {
                 "\"auto\"",
                 "model-error floor on the quantisation term, as a fraction of it (auto: from the data; zero when the counter noise is white)",
             ),
+            ParamDoc::optional(
+                "quantisation",
+                "\"fit\" | \"pulse_weight\" | float",
+                "\"fit\"",
+                "fit: Q is estimated; pulse_weight: Q = w/sqrt(12) from each channel's pulse weight w (kept by `scale`), the quantisation of an ideal counter, so the short taus, where a counter's deterministic pattern departs from 3Q^2/tau^2, cannot bend N; a number: Q in arcsec",
+            )
+            .unit("arcsec"),
             ParamDoc::optional(
                 "significance",
                 "float",
@@ -140,6 +171,24 @@ pub fn factory() -> TypedFactory<AllanFitParams> {
         if !(p.significance.is_finite() && p.significance >= 0.0) {
             errors.push(ParamError::new("significance", "must be >= 0"));
         }
+        let quantisation = match &p.quantisation {
+            QuantisationParam::Named(s) if s == "fit" => Quantisation::Fit,
+            QuantisationParam::Named(s) if s == "pulse_weight" => Quantisation::PulseWeight,
+            QuantisationParam::Known(q) if q.is_finite() && *q > 0.0 => Quantisation::Known(*q),
+            _ => {
+                errors.push(ParamError::new(
+                    "quantisation",
+                    "use \"fit\", \"pulse_weight\" or a quantisation noise Q > 0 in arcsec",
+                ));
+                Quantisation::Fit
+            }
+        };
+        if quantisation != Quantisation::Fit && !terms[0] {
+            errors.push(ParamError::new(
+                "quantisation",
+                "a known quantisation needs the term Q in `terms`",
+            ));
+        }
         if !errors.is_empty() {
             return Err(errors);
         }
@@ -155,13 +204,17 @@ pub fn factory() -> TypedFactory<AllanFitParams> {
             min_z_extra: p.significance,
             ..FitOptions::default()
         };
-        Ok(Box::new(AllanFitStage { options }) as Box<dyn Stage>)
+        Ok(Box::new(AllanFitStage {
+            options,
+            quantisation,
+        }) as Box<dyn Stage>)
     })
 }
 
 #[derive(Debug)]
 pub struct AllanFitStage {
     options: FitOptions,
+    quantisation: Quantisation,
 }
 
 fn main_schema() -> SchemaRef {
@@ -295,7 +348,23 @@ impl Stage for AllanFitStage {
             let tau0 = tau.value(first) / m.value(first) as f64;
             // n terms = phase points - 2m; rate samples = phase points - 1.
             let n_samples = (n.value(first) + 2 * m.value(first)).saturating_sub(1) as usize;
-            let fit = fit_allan(&taus, &ms, &avar, n_samples, tau0, &self.options)
+            let q_arcsec = match self.quantisation {
+                Quantisation::Fit => None,
+                Quantisation::Known(q) => Some(q),
+                Quantisation::PulseWeight => Some(
+                    pulse_weight_arcsec(input.schema(), name).ok_or_else(|| {
+                        StageError::data(format!(
+                            "channel `{name}`: `quantisation = \"pulse_weight\"` needs the channel's pulse weight (schema metadata `{QUANTUM_KEY_PREFIX}{name}`, written by `scale` when it converts pulses); give Q in arcsec instead"
+                        ))
+                    })? / 12f64.sqrt(),
+                ),
+            };
+            let mut options = self.options.clone();
+            if let Some(q) = q_arcsec {
+                // Q = sqrt(A_-2 / 3) in arcsec for a rate in deg/h and tau in s.
+                options.fixed[0] = Some(3.0 * q * q / (to_deg_h * to_deg_h));
+            }
+            let fit = fit_allan(&taus, &ms, &avar, n_samples, tau0, &options)
                 .map_err(|e| StageError::data(format!("channel `{name}`: {e}")))?;
             for (k, &t) in taus.iter().enumerate() {
                 curve.push((name.clone(), t, avar[k].sqrt(), fit.coeffs));
@@ -372,3 +441,115 @@ impl Stage for AllanFitStage {
 }
 
 type AllanFitCoeffs = [f64; 5];
+
+/// Prefix of the schema metadata key that carries a channel's angle quantum (its pulse weight).
+pub const QUANTUM_KEY_PREFIX: &str = "quantum_arcsec.";
+
+/// The pulse weight of `channel` from schema metadata, arcsec.
+fn pulse_weight_arcsec(schema: &Schema, channel: &str) -> Option<f64> {
+    schema
+        .metadata()
+        .get(&format!("{QUANTUM_KEY_PREFIX}{channel}"))
+        .and_then(|v| v.trim().parse::<f64>().ok())
+        .filter(|w| w.is_finite() && *w > 0.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use std::collections::HashMap;
+
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, StandardNormal};
+    use sagnac_engine::StageFactory;
+    use sagnac_engine::schema::SAMPLE_RATE_KEY;
+    use sagnac_engine::stage::CtxSinks;
+
+    use super::*;
+
+    fn run_stage(factory: &dyn StageFactory, params: &str, input: &Table) -> Result<Table, String> {
+        let p = sagnac_engine::StageParams::from_table(params.parse().unwrap());
+        let stage = factory
+            .create(&p, &CreateCtx::default())
+            .map_err(|e| e[0].message.clone())?;
+        stage
+            .plan(&[input.schema().clone()])
+            .map_err(|e| e.to_string())?;
+        let sinks = CtxSinks::default();
+        let ctx = ExecCtx::new("s", 1024, vec![None], &[], &sinks);
+        Ok(stage
+            .run(std::slice::from_ref(input), &ctx)
+            .map_err(|e| e.to_string())?
+            .remove(0))
+    }
+
+    /// An `allan` table of a 1 Hz rate series (deg/h) with or without the channel's quantum.
+    fn adev(quantum: Option<&str>) -> Table {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        // White rate noise of N = 0.001 deg/sqrt(h) (0.06 deg/h at 1 s) plus white angle noise.
+        let n = 20_000;
+        let angle: Vec<f64> = (0..=n)
+            .map(|_| {
+                let v: f64 = StandardNormal.sample(&mut rng);
+                0.3 * v
+            })
+            .collect::<Vec<f64>>();
+        let rate: Vec<f64> = (0..n)
+            .map(|k| {
+                let w: f64 = StandardNormal.sample(&mut rng);
+                0.06 * w + angle[k + 1] - angle[k]
+            })
+            .collect();
+        let mut md = HashMap::from([(SAMPLE_RATE_KEY.to_owned(), "1".to_owned())]);
+        if let Some(q) = quantum {
+            md.insert(format!("{QUANTUM_KEY_PREFIX}g"), q.to_owned());
+        }
+        let schema = Arc::new(Schema::new_with_metadata(
+            vec![field("g", DataType::Float64, Some("deg/h"))],
+            md,
+        ));
+        let t = Table::from_columns(schema, &[f64_array(rate)], 4096).unwrap();
+        run_stage(
+            &crate::noise::allan::factory(),
+            "columns = [\"g\"]\ntaus = \"octave\"",
+            &t,
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn the_pulse_weight_gives_the_quantisation_and_its_absence_is_an_error() {
+        let table = adev(Some("1.2"));
+        assert!(
+            table
+                .schema()
+                .metadata()
+                .contains_key(&format!("{QUANTUM_KEY_PREFIX}g")),
+            "allan keeps the channel's quantum"
+        );
+        let fit = run_stage(
+            &factory(),
+            "terms = [\"Q\", \"N\"]\nquantisation = \"pulse_weight\"",
+            &table,
+        )
+        .unwrap();
+        let q = fit.f64_values("Q").unwrap()[0];
+        assert!((q - 1.2 / 12f64.sqrt()).abs() < 1e-12, "Q = {q}");
+        assert_eq!(fit.f64_values("Q_err").unwrap()[0], 0.0);
+        let n = fit.f64_values("N").unwrap()[0];
+        let n_err = fit.f64_values("N_err").unwrap()[0];
+        assert!(
+            n_err > 0.0 && (n - 0.001).abs() < 4.0 * n_err,
+            "N = {n} +- {n_err}"
+        );
+        // A known number works without metadata; the metadata rule names what is missing.
+        let known = run_stage(&factory(), "quantisation = 0.3", &adev(None)).unwrap();
+        assert!((known.f64_values("Q").unwrap()[0] - 0.3).abs() < 1e-12);
+        let e = run_stage(&factory(), "quantisation = \"pulse_weight\"", &adev(None)).unwrap_err();
+        assert!(
+            e.contains("channel `g`") && e.contains("quantum_arcsec.g"),
+            "{e}"
+        );
+        let e = run_stage(&factory(), "quantisation = \"exact\"", &adev(None)).unwrap_err();
+        assert!(e.contains("pulse_weight"), "{e}");
+    }
+}

@@ -2,6 +2,7 @@
 //! Legendre polynomials of the scaled time by QR and subtracted at every sample
 //! (methods.md 6; pitfall 12.4: it lowers the Allan variance at long taus).
 
+use rayon::prelude::*;
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
@@ -360,29 +361,38 @@ impl Stage for Detrend {
             .map(|rows| rows.iter().map(|&k| time[k]).sum::<f64>() / rows.len() as f64)
             .collect();
 
+        // Columns are independent: one task each.
+        let per_column: Vec<Result<DetrendedColumn, StageError>> = l
+            .columns
+            .par_iter()
+            .map(|c| {
+                let v = input.f64_values(c)?;
+                if let Some(k) = v.iter().position(|x| !x.is_finite()) {
+                    return Err(StageError::data(format!(
+                        "column `{c}` is not finite at row {k}"
+                    )));
+                }
+                let means: Vec<f64> = block_rows
+                    .iter()
+                    .map(|rows| rows.iter().map(|&k| v[k]).sum::<f64>() / rows.len() as f64)
+                    .collect();
+                let trend = fit_trend(&block_time, &means, self.params.order, t_min, t_max)
+                    .map_err(|e| StageError::data(format!("column `{c}`: {e}")))?;
+                let residual: Vec<f64> = time
+                    .iter()
+                    .zip(&v)
+                    .map(|(&t, &x)| x - trend.eval(t))
+                    .collect();
+                let idx = input.schema().index_of(c)?;
+                Ok((c.clone(), trend, means, idx, Float64Array::from(residual)))
+            })
+            .collect();
         let mut trends: Vec<(String, Trend, Vec<f64>)> = Vec::new();
         let mut new_cols: Vec<(usize, Float64Array)> = Vec::new();
-        for c in &l.columns {
-            let v = input.f64_values(c)?;
-            if let Some(k) = v.iter().position(|x| !x.is_finite()) {
-                return Err(StageError::data(format!(
-                    "column `{c}` is not finite at row {k}"
-                )));
-            }
-            let means: Vec<f64> = block_rows
-                .iter()
-                .map(|rows| rows.iter().map(|&k| v[k]).sum::<f64>() / rows.len() as f64)
-                .collect();
-            let trend = fit_trend(&block_time, &means, self.params.order, t_min, t_max)
-                .map_err(|e| StageError::data(format!("column `{c}`: {e}")))?;
-            let residual: Vec<f64> = time
-                .iter()
-                .zip(&v)
-                .map(|(&t, &x)| x - trend.eval(t))
-                .collect();
-            let idx = input.schema().index_of(c)?;
-            new_cols.push((idx, Float64Array::from(residual)));
-            trends.push((c.clone(), trend, means));
+        for r in per_column {
+            let (c, trend, means, idx, residual) = r?;
+            new_cols.push((idx, residual));
+            trends.push((c, trend, means));
         }
 
         let residual_schema = Self::residual_schema(input.schema(), &l.columns);
@@ -440,6 +450,9 @@ impl Stage for Detrend {
         Ok(vec![residual, trend_table, coef_table])
     }
 }
+
+/// One detrended column: name, trend, block means, column index, residual.
+type DetrendedColumn = (String, Trend, Vec<f64>, usize, Float64Array);
 
 #[cfg(test)]
 mod tests {

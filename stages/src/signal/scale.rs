@@ -4,9 +4,9 @@ use std::sync::Arc;
 
 use arrow::array::{Array, ArrayRef, Float64Array, RecordBatch};
 use arrow::compute::cast;
-use arrow::datatypes::{DataType, Field, SchemaRef};
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use rayon::prelude::*;
-use sagnac_engine::schema::{sample_rate, with_fields, with_unit};
+use sagnac_engine::schema::{sample_rate, with_unit};
 use sagnac_engine::{
     CreateCtx, ExecCtx, Needs, ParamDoc, ParamError, PlanError, PortDoc, Stage, StageDoc,
     StageError, StagePlan, Table, TypedFactory,
@@ -14,6 +14,7 @@ use sagnac_engine::{
 use serde::Deserialize;
 
 use crate::columns::{PerColumn, numeric_columns, unit_in};
+use crate::noise::allan_fit::QUANTUM_KEY_PREFIX;
 use crate::units::{Kind, Unit, factor};
 
 /// Schema metadata key with the pulse weight(s) in arcsec (recording format).
@@ -100,13 +101,16 @@ pub struct Scale {
 
 impl Scale {
     /// Per column: the factor from stored values to the target unit.
-    fn factors(&self, schema: &SchemaRef) -> Result<Vec<f64>, PlanError> {
+    /// Per column: the factor from stored values to the target unit, and the pulse weight
+    /// (arcsec) of a column converted from pulses.
+    fn factors(&self, schema: &SchemaRef) -> Result<Vec<(f64, Option<f64>)>, PlanError> {
         let fields = numeric_columns(schema, &self.params.columns, "columns")?;
         let n = fields.len();
         let mut errors = Vec::new();
         let mut out = Vec::with_capacity(n);
         for (i, f) in fields.iter().enumerate() {
             let param = format!("columns[{i}]");
+            let mut quantum = None;
             let unit = match unit_in(f, &[Kind::Pulse, Kind::Rate, Kind::Angle], &param) {
                 Ok(u) => u,
                 Err(e) => {
@@ -158,6 +162,7 @@ impl Scale {
                         );
                         continue;
                     }
+                    quantum = Some(w);
                     let to_angle = factor(
                         "arcsec",
                         if self.to.kind == Kind::Angle {
@@ -200,7 +205,7 @@ impl Scale {
                     continue;
                 }
             };
-            out.push(k);
+            out.push((k, quantum));
         }
         PlanError::collect(errors)?;
         Ok(out)
@@ -210,7 +215,7 @@ impl Scale {
 impl Stage for Scale {
     fn plan(&self, inputs: &[SchemaRef]) -> Result<StagePlan, PlanError> {
         let schema = &inputs[0];
-        self.factors(schema)?;
+        let factors = self.factors(schema)?;
         let fields: Vec<Field> = schema
             .fields()
             .iter()
@@ -225,11 +230,18 @@ impl Stage for Scale {
                 }
             })
             .collect();
-        let mut plan =
-            StagePlan::new(vec![with_fields(schema, fields)]).needs(vec![Needs::Columns {
-                columns: self.params.columns.clone(),
-                passthrough: true,
-            }]);
+        // Each converted counter's quantum rides along for `allan_fit`'s known quantisation.
+        let mut md = schema.metadata().clone();
+        for (c, (_, w)) in self.params.columns.iter().zip(&factors) {
+            if let Some(w) = w {
+                md.insert(format!("{QUANTUM_KEY_PREFIX}{c}"), format!("{w}"));
+            }
+        }
+        let out = Arc::new(Schema::new_with_metadata(fields, md));
+        let mut plan = StagePlan::new(vec![out]).needs(vec![Needs::Columns {
+            columns: self.params.columns.clone(),
+            passthrough: true,
+        }]);
         if self.params.accumulate {
             plan = plan.whole_series();
         }
@@ -282,7 +294,7 @@ impl Stage for Scale {
                     } else {
                         None
                     };
-                    cols[c] = convert(batch.column(c), factors[j], start)?;
+                    cols[c] = convert(batch.column(c), factors[j].0, start)?;
                 }
                 Ok(RecordBatch::try_new(out_schema.clone(), cols)?)
             })
@@ -448,6 +460,14 @@ mod tests {
         assert_eq!(
             unit_of(out.schema().field_with_name("g").unwrap()),
             Some("deg/h")
+        );
+        // The counter's quantum rides along for `allan_fit`'s known quantisation.
+        assert_eq!(
+            out.schema()
+                .metadata()
+                .get(&format!("{QUANTUM_KEY_PREFIX}g"))
+                .map(String::as_str),
+            Some("1.5")
         );
         // The time column passes through without a copy.
         let a = t.batches()[0].column(0).to_data();

@@ -512,9 +512,18 @@ impl Stage for SyncStage {
             }
         }
         if let Some((wn, wu)) = earth {
+            // The outer angle is locked for most records: the Earth term changes only with it.
+            let along = |beta_deg: f64| {
+                let beta = beta_deg * DEG;
+                (-wn * beta.sin() + wu * beta.cos()) * dt
+            };
+            let (mut last, mut term) = (beta_const, along(beta_const));
             for (k, s) in inc.iter_mut().enumerate() {
-                let beta = outer.as_ref().map_or(beta_const, |o| o[k]) * DEG;
-                *s -= (-wn * beta.sin() + wu * beta.cos()) * dt;
+                let beta = outer.as_ref().map_or(beta_const, |o| o[k]);
+                if beta.to_bits() != last.to_bits() {
+                    (last, term) = (beta, along(beta));
+                }
+                *s -= term;
             }
         }
 
