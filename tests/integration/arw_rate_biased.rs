@@ -166,6 +166,7 @@ fn five_hour_runs_over_sixteen_seeds_are_unbiased_and_covered() {
     let mut delay_errors = Vec::new();
     let mut bare = Vec::new();
     let mut offsets = Vec::new();
+    let mut offsets_z = Vec::new();
     for seed in 1..=16 {
         let o = run(seed, 18_000.0, Variant::Shipped);
         let delay = o.f64s("sync.delay", "delay_s")[0];
@@ -180,13 +181,18 @@ fn five_hour_runs_over_sixteen_seeds_are_unbiased_and_covered() {
             sigmas.push(n_err[g]);
         }
         drop(o);
-        // The variants on the first six seeds: enough to see their effect, and CI time.
+        // The Allan variance from every start offset (methods.md 12.2) on every seed; the
+        // recipe without the harmonic fit on the first six (its effect is gross).
+        let o = run(seed, 18_000.0, Variant::AllOffsets);
+        let (n_all, err_all) = (o.f64s("fit", "N"), o.f64s("fit", "N_err"));
+        for g in 0..3 {
+            offsets.push(n_all[g] - N_TRUE);
+            offsets_z.push(((n_all[g] - N_TRUE) / err_all[g]).abs());
+        }
+        drop(o);
         if seed <= 6 {
             let o = run(seed, 18_000.0, Variant::NoHarmonicFit);
             bare.extend(o.f64s("fit", "N").iter().map(|n| n - N_TRUE));
-            drop(o);
-            let o = run(seed, 18_000.0, Variant::AllOffsets);
-            offsets.extend(o.f64s("fit", "N").iter().map(|n| n - N_TRUE));
         }
     }
     let (mean, se, sd) = stats(&errors);
@@ -194,9 +200,10 @@ fn five_hour_runs_over_sixteen_seeds_are_unbiased_and_covered() {
     let (bare_mean, _, bare_sd) = stats(&bare);
     let (off_mean, off_se, off_sd) = stats(&offsets);
     let worst_delay = delay_errors.iter().fold(0.0_f64, |a, d| a.max(d.abs()));
+    let off_outside = offsets_z.iter().filter(|&&z| z > 3.0).count();
     eprintln!(
         "rate-biased 5 h, {} runs: mean error {:+.2} % (SE {:.2} %), scatter {:.2} %, mean reported sigma {:.2} %, outside 3 sigma {}; \
-         without harmonic fit {:+.1} % (scatter {:.1} %); all start offsets {:+.2} % (SE {:.2} %, scatter {:.2} %); worst delay error {:.2} us",
+         without harmonic fit {:+.1} % (scatter {:.1} %); all start offsets {:+.2} % (SE {:.2} %, scatter {:.2} %, outside 3 sigma {}); worst delay error {:.2} us",
         errors.len(),
         100.0 * mean / N_TRUE,
         100.0 * se / N_TRUE,
@@ -208,6 +215,7 @@ fn five_hour_runs_over_sixteen_seeds_are_unbiased_and_covered() {
         100.0 * off_mean / N_TRUE,
         100.0 * off_se / N_TRUE,
         100.0 * off_sd / N_TRUE,
+        off_outside,
         1e6 * worst_delay,
     );
     // No detectable bias: within two standard errors of the mean plus 1 %. (Before Q was taken

@@ -615,12 +615,14 @@ fn estimate_delay_on(
 }
 
 /// Rows a fit of the slow terms `c, kappa, b` needs at most: they are set by the whole record's
-/// span, not by its sampling, and every `n / FIT_ROWS`-th row determines them as well (to
-/// `sqrt(stride)` of their statistical error, far below anything reported).
-const FIT_ROWS: usize = 100_000;
+/// span, not by its sampling, and every `n / FIT_ROWS`-th row (0.9 s apart on 5 h at 200 Hz)
+/// determines them as well, to `sqrt(stride)` of their statistical error, which is far below
+/// anything they are used for (the reported scale-factor and bias residuals, the plot).
+const FIT_ROWS: usize = 20_000;
 
 /// Fits `c, kappa, b` with the delay fixed at `tau` (the exact secant regressor), on every
-/// `ceil(n / FIT_ROWS)`-th row.
+/// `ceil(n / FIT_ROWS)`-th row. The secant of the thinned record is its cubic Hermite one,
+/// exact at constant rate and in a ramp, as on the full record.
 pub fn fixed_delay(
     time: &[f64],
     d: &[f64],
@@ -630,25 +632,16 @@ pub fn fixed_delay(
     tau: f64,
     opts: &RobustOptions,
 ) -> Result<DelayFit, FitError> {
-    let mut x = Vec::new();
-    secant_regressor(time, table, local_rate, tau, dt, &mut x);
     let stride = d.len().div_ceil(FIT_ROWS).max(1);
-    if stride == 1 {
-        return fit_delay(time, d, table, &x, Some(tau), opts);
-    }
     let pick = |v: &[f64]| -> Vec<f64> { v.iter().step_by(stride).copied().collect() };
+    let (time, d, table, local_rate) = (pick(time), pick(d), pick(table), pick(local_rate));
+    let mut x = Vec::new();
+    secant_regressor(&time, &table, &local_rate, tau, dt * stride as f64, &mut x);
     let opts = RobustOptions {
         block_rows: opts.block_rows.div_ceil(stride).max(1),
         ..*opts
     };
-    fit_delay(
-        &pick(time),
-        &pick(d),
-        &pick(table),
-        &pick(&x),
-        Some(tau),
-        &opts,
-    )
+    fit_delay(&time, &d, &table, &x, Some(tau), &opts)
 }
 
 /// How much the table rate changes beyond what the linear terms absorb: the rms residual of
