@@ -523,7 +523,19 @@ fn estimate_delay_on(
     };
     let theta: Vec<f64> = table.iter().map(|a| a - table[0]).collect();
     let t: Vec<f64> = time.iter().map(|x| x - time[0]).collect();
-    let (d_f, theta_f, t_f) = (filter(d), filter(&theta), filter(&t));
+    let ((d_f, theta_f), (t_f, mut x_f)) = rayon::join(
+        || rayon::join(|| filter(d), || filter(&theta)),
+        || {
+            rayon::join(
+                || filter(&t),
+                || {
+                    let mut x = Vec::new();
+                    delay_regressor(time, smooth_rate, dt, &mut x);
+                    filter(&x)
+                },
+            )
+        },
+    );
     let mut opts = *opts;
     let reach = (2 * h).div_ceil(opts.block_rows.max(1));
     opts.lags = opts.lags.max(reach);
@@ -541,9 +553,6 @@ fn estimate_delay_on(
             out[2] = x_f[k];
         }
     };
-    let mut x = Vec::new();
-    delay_regressor(time, smooth_rate, dt, &mut x);
-    let mut x_f = filter(&x);
     // The fit's rows: all of them unfiltered, the informative ones after the high-pass.
     let rows: Vec<usize> = if h == 0 || every_row {
         (0..n).collect()

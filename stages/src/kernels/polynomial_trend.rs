@@ -45,6 +45,23 @@ pub struct Trend {
     pub t_max: f64,
 }
 
+/// `((2j + 1) / (j + 1), j / (j + 1))` of the Legendre recurrence.
+const fn legendre_ratios(j: usize) -> (f64, f64) {
+    let jf = j as f64;
+    ((2.0 * jf + 1.0) / (jf + 1.0), jf / (jf + 1.0))
+}
+
+/// [`legendre_ratios`] for the orders a trend uses in practice.
+const RECURRENCE: [(f64, f64); 12] = {
+    let mut t = [(0.0, 0.0); 12];
+    let mut j = 0;
+    while j < 12 {
+        t[j] = legendre_ratios(j);
+        j += 1;
+    }
+    t
+};
+
 impl Trend {
     /// The trend at time `t`.
     pub fn eval(&self, t: f64) -> f64 {
@@ -57,8 +74,13 @@ impl Trend {
             sum += self.coefficients[1] * s;
         }
         for j in 1..order {
-            let jf = j as f64;
-            let next = ((2.0 * jf + 1.0) * s * p - jf * p_prev) / (jf + 1.0);
+            // (j + 1) P_{j+1} = (2j + 1) s P_j - j P_{j-1}, with the ratios precomputed: this
+            // runs at every sample of every column.
+            let (a, b) = RECURRENCE
+                .get(j)
+                .copied()
+                .unwrap_or_else(|| legendre_ratios(j));
+            let next = a * s * p - b * p_prev;
             sum += self.coefficients[j + 1] * next;
             p_prev = p;
             p = next;

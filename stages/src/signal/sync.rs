@@ -498,43 +498,51 @@ impl Stage for SyncStage {
             None => None,
         };
         let beta_const = p.outer_angle_deg.unwrap_or(0.0);
-        let mut inc = vec![0.0; n];
-        for (i, c) in p.columns.iter().enumerate() {
-            let v = input.f64_values(c)?;
-            if let Some(k) = v.iter().position(|x| !x.is_finite()) {
-                return Err(StageError::data(format!(
-                    "column `{c}` is not finite at row {k}"
-                )));
-            }
-            let w = self.weights[i] * r.gyro_to_deg_s[i] * dt;
-            for (s, x) in inc.iter_mut().zip(&v) {
-                *s += w * x;
-            }
-        }
-        if let Some((wn, wu)) = earth {
-            // The outer angle is locked for most records: the Earth term changes only with it.
-            let along = |beta_deg: f64| {
-                let beta = beta_deg * DEG;
-                (-wn * beta.sin() + wu * beta.cos()) * dt
-            };
-            let (mut last, mut term) = (beta_const, along(beta_const));
-            for (k, s) in inc.iter_mut().enumerate() {
-                let beta = outer.as_ref().map_or(beta_const, |o| o[k]);
-                if beta.to_bits() != last.to_bits() {
-                    (last, term) = (beta, along(beta));
-                }
-                *s -= term;
-            }
-        }
-
-        let mut table = Vec::new();
-        unwrap_deg(&time, &wrapped, &mut table);
         let half_rows = (RATE_HALF_WINDOW_S * r.fs).round().max(1.0) as usize;
-        let mut rate = Vec::new();
-        central_rate(&time, &table, half_rows, &mut rate);
+        // The gyro side and the table side are independent until they are compared.
+        let gyro_angle = || -> Result<Vec<f64>, StageError> {
+            let mut inc = vec![0.0; n];
+            for (i, c) in p.columns.iter().enumerate() {
+                let v = input.f64_values(c)?;
+                if let Some(k) = v.iter().position(|x| !x.is_finite()) {
+                    return Err(StageError::data(format!(
+                        "column `{c}` is not finite at row {k}"
+                    )));
+                }
+                let w = self.weights[i] * r.gyro_to_deg_s[i] * dt;
+                for (s, x) in inc.iter_mut().zip(&v) {
+                    *s += w * x;
+                }
+            }
+            if let Some((wn, wu)) = earth {
+                // The outer angle is locked for most records: the Earth term changes only with it.
+                let along = |beta_deg: f64| {
+                    let beta = beta_deg * DEG;
+                    (-wn * beta.sin() + wu * beta.cos()) * dt
+                };
+                let (mut last, mut term) = (beta_const, along(beta_const));
+                for (k, s) in inc.iter_mut().enumerate() {
+                    let beta = outer.as_ref().map_or(beta_const, |o| o[k]);
+                    if beta.to_bits() != last.to_bits() {
+                        (last, term) = (beta, along(beta));
+                    }
+                    *s -= term;
+                }
+            }
+            Ok(inc)
+        };
         // One-row rates for interpolation (exact to a ramp corner), smoothed ones as regressor.
-        let mut local_rate = Vec::new();
-        central_rate(&time, &table, 1, &mut local_rate);
+        let table_angle = || {
+            let mut table = Vec::new();
+            unwrap_deg(&time, &wrapped, &mut table);
+            let mut rate = Vec::new();
+            central_rate(&time, &table, half_rows, &mut rate);
+            let mut local_rate = Vec::new();
+            central_rate(&time, &table, 1, &mut local_rate);
+            (table, rate, local_rate)
+        };
+        let (inc, (table, rate, local_rate)) = rayon::join(gyro_angle, table_angle);
+        let inc = inc?;
         let mut d = Vec::new();
         let gaps = angle_difference(&time, &inc, &table, &local_rate, dt, &mut d);
         if gaps > 0 {
@@ -548,8 +556,11 @@ impl Stage for SyncStage {
         };
         let mut regressor = Vec::new();
         delay_regressor(&time, &rate, dt, &mut regressor);
-        let rate_change = rate_change_rms(&time, &table, &regressor).map_err(fit_err)?;
-        let noise = rate_noise(&rate, half_rows);
+        let (rate_change, noise) = rayon::join(
+            || rate_change_rms(&time, &table, &regressor),
+            || rate_noise(&rate, half_rows),
+        );
+        let rate_change = rate_change.map_err(fit_err)?;
         let observable = rate_change >= p.min_rate_change_deg_s.max(10.0 * noise);
         let opts = delay_fit_options(r.fs);
         let (fit, estimated, source) = match self.fixed {
@@ -648,16 +659,20 @@ impl Stage for SyncStage {
         angle_difference(&time, &inc, &compensated, &local_rate, dt, &mut d_after);
         let linear =
             |k: usize| fit.kappa * (table[k] - table[0]) + fit.bias_deg_s * (time[k] - time[0]);
-        let centred = |v: &[f64]| -> Vec<f64> {
-            let r: Vec<f64> = (0..n).map(|k| v[k] - linear(k)).collect();
-            let mean = r.iter().sum::<f64>() / n as f64;
-            r.into_iter().map(|x| (x - mean) * to_arcsec).collect()
-        };
-        let before = centred(&d);
-        let after = centred(&d_after);
+        // The mean over every row, the values only on the plotted ones.
         let step = (r.fs / 10.0).round().max(1.0) as usize;
+        let centred = |v: &[f64]| -> ArrayRef {
+            let mean = (0..n).map(|k| v[k] - linear(k)).sum::<f64>() / n as f64;
+            f64_array(
+                (0..n)
+                    .step_by(step)
+                    .map(|k| (v[k] - linear(k) - mean) * to_arcsec)
+                    .collect(),
+            )
+        };
+        let (before, after) = rayon::join(|| centred(&d), || centred(&d_after));
         let pick = |v: &[f64]| f64_array(v.iter().step_by(step).copied().collect());
-        let diff_cols: Vec<ArrayRef> = vec![pick(&time), pick(&before), pick(&after)];
+        let diff_cols: Vec<ArrayRef> = vec![pick(&time), before, after];
         let difference = Table::from_columns(difference_schema(), &diff_cols, ctx.batch_rows)?;
         Ok(vec![main, delay, difference])
     }
