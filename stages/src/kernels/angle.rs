@@ -3,28 +3,33 @@
 
 use std::f64::consts::TAU;
 
-/// Unwraps angles reported modulo `period` (e.g. 360 deg): a step of more than half a period
-/// is taken as a wrap. Already unwrapped input comes back unchanged. The first value is kept,
-/// so the result stays an absolute angle (its value modulo `period` is the reported one).
-pub fn unwrap(angle: &[f64], period: f64, out: &mut Vec<f64>) {
+/// Unwraps angles reported modulo `period` (e.g. 360 deg, or 2 pi rad), sampled at `time`.
+///
+/// Each step is taken as the multiple of `period` nearest to the step the previous rate
+/// predicts over the actual time step, so a wrap is recognised as such even across lost rows
+/// at a high rate; without a previous rate (the first step) a step of more than half a period
+/// is a wrap. Already unwrapped input comes back unchanged, and the first value is kept, so
+/// the result stays an absolute angle (its value modulo `period` is the reported one).
+pub fn unwrap(time: &[f64], angle: &[f64], period: f64, out: &mut Vec<f64>) {
     out.clear();
     out.reserve(angle.len());
-    let Some(&first) = angle.first() else {
-        return;
-    };
-    let half = period / 2.0;
-    let mut turns = 0.0_f64;
-    let mut prev = first;
-    out.push(first);
-    for &a in &angle[1..] {
-        let step = a - prev;
-        // Whole periods, so an input that is already unwrapped (steps below half a period)
-        // is not touched, and a wrapped one can jump several periods after a gap.
-        if step.abs() > half {
-            turns -= (step / period).round();
+    let mut offset = 0.0;
+    for (k, &raw) in angle.iter().enumerate() {
+        if k == 0 {
+            out.push(raw);
+            continue;
         }
-        prev = a;
-        out.push(a + turns * period);
+        let prev = out[k - 1];
+        let predicted = if k >= 2 {
+            let rate = (out[k - 1] - out[k - 2]) / (time[k - 1] - time[k - 2]);
+            prev + rate * (time[k] - time[k - 1])
+        } else {
+            prev
+        };
+        let candidate = raw + offset;
+        let turns = ((predicted - candidate) / period).round();
+        offset += period * turns;
+        out.push(raw + offset);
     }
 }
 
@@ -76,17 +81,55 @@ pub fn wrap_tau(x: f64) -> f64 {
 mod tests {
     use super::*;
 
+    /// Regular sample times, 5 ms apart.
+    fn steps(n: usize) -> Vec<f64> {
+        (1..=n).map(|k| k as f64 * 0.005).collect()
+    }
+
+    #[test]
+    fn unwrap_undoes_wraps_even_across_a_gap() {
+        let fs = 200.0;
+        // 170 deg/s: 0.85 deg per sample, a lost stretch of 150 rows is 127.5 deg.
+        let time: Vec<f64> = (1..=2000)
+            .filter(|k| !(500..650).contains(k))
+            .map(|k| f64::from(k) / fs)
+            .collect();
+        let truth: Vec<f64> = time.iter().map(|t| 10.0 + 170.0 * t).collect();
+        let wrapped: Vec<f64> = truth.iter().map(|a| a.rem_euclid(360.0)).collect();
+        let mut out = Vec::new();
+        unwrap(&time, &wrapped, 360.0, &mut out);
+        for (a, b) in out.iter().zip(&truth) {
+            assert!((a - b).abs() < 1e-9, "{a} vs {b}");
+        }
+        // Backwards rotation wraps the other way.
+        let back: Vec<f64> = truth.iter().map(|a| (-a).rem_euclid(360.0)).collect();
+        unwrap(&time, &back, 360.0, &mut out);
+        for (a, b) in out.iter().zip(&truth) {
+            let want = out[0] - (b - truth[0]);
+            assert!((a - want).abs() < 1e-9, "{a} vs {want}");
+        }
+        // The same in radians.
+        let rad: Vec<f64> = truth
+            .iter()
+            .map(|a| a.to_radians().rem_euclid(TAU))
+            .collect();
+        unwrap(&time, &rad, TAU, &mut out);
+        for (a, b) in out.iter().zip(&truth) {
+            assert!((a - b.to_radians()).abs() < 1e-9, "{a} vs {b}");
+        }
+    }
+
     #[test]
     fn unwrap_restores_a_wrapped_ramp_and_leaves_unwrapped_input_alone() {
         let truth: Vec<f64> = (0..5000).map(|i| 17.0 + 0.3 * f64::from(i)).collect();
         let wrapped: Vec<f64> = truth.iter().map(|a| a.rem_euclid(360.0)).collect();
         let mut out = Vec::new();
-        unwrap(&wrapped, 360.0, &mut out);
+        unwrap(&steps(wrapped.len()), &wrapped, 360.0, &mut out);
         for (a, b) in out.iter().zip(&truth) {
             assert!((a - b).abs() < 1e-9, "{a} {b}");
         }
         let mut again = Vec::new();
-        unwrap(&out, 360.0, &mut again);
+        unwrap(&steps(out.len()), &out, 360.0, &mut again);
         assert_eq!(again, out);
     }
 
@@ -95,14 +138,14 @@ mod tests {
         let truth: Vec<f64> = (0..3000).map(|i| 5.0 - 0.7 * f64::from(i)).collect();
         let wrapped: Vec<f64> = truth.iter().map(|a| a.rem_euclid(360.0)).collect();
         let mut out = Vec::new();
-        unwrap(&wrapped, 360.0, &mut out);
+        unwrap(&steps(wrapped.len()), &wrapped, 360.0, &mut out);
         for (a, b) in out.iter().zip(&truth) {
             assert!((a - b).abs() < 1e-9);
         }
-        // A step of 2.2 turns arrives as 0.2 of a turn after wrapping: it cannot be told from
-        // a small step, which is why gaps longer than half a revolution are reported upstream.
+        // Without a rate yet, a step of more than half a turn is a wrap; after that the rate
+        // predicts the next angle (here -20 deg a step, so 20 deg is -340 deg + one turn).
         let mut out = Vec::new();
-        unwrap(&[10.0, 350.0, 20.0], 360.0, &mut out);
+        unwrap(&steps(3), &[10.0, 350.0, 20.0], 360.0, &mut out);
         assert_eq!(out, vec![10.0, -10.0, 20.0]);
     }
 

@@ -23,33 +23,6 @@ use crate::kernels::robust_ls::{FitError, RobustFit, RobustOptions, robust_fit, 
 /// Half width of the central difference that gives the table rate, s (methods.md 4).
 pub const RATE_HALF_WINDOW_S: f64 = 0.1;
 
-/// Unwraps an angle reported in `[0, 360)` deg: each step is taken as the multiple of 360 deg
-/// nearest to the step the previous rate predicts over the actual time step, so a wrap is
-/// recognised as such even across lost rows. Without a previous rate (the first step) a step of
-/// more than 180 deg is a wrap.
-pub fn unwrap_deg(time: &[f64], wrapped: &[f64], out: &mut Vec<f64>) {
-    out.clear();
-    out.reserve(wrapped.len());
-    let mut offset = 0.0;
-    for (k, &raw) in wrapped.iter().enumerate() {
-        if k == 0 {
-            out.push(raw);
-            continue;
-        }
-        let prev = out[k - 1];
-        let predicted = if k >= 2 {
-            let rate = (out[k - 1] - out[k - 2]) / (time[k - 1] - time[k - 2]);
-            prev + rate * (time[k] - time[k - 1])
-        } else {
-            prev
-        };
-        let candidate = raw + offset;
-        let turns = ((predicted - candidate) / 360.0).round();
-        offset += 360.0 * turns;
-        out.push(raw + offset);
-    }
-}
-
 /// Table rate at each row from the rows `half_rows` before and after (truncated at the ends):
 /// the slope at `t_k` of the parabola through the three angles, in the actual times. With no
 /// gap that is the plain central difference (the middle angle has weight zero); with a gap in
@@ -760,30 +733,6 @@ mod tests {
     use rand_chacha::ChaCha8Rng;
 
     use super::*;
-
-    #[test]
-    fn unwrap_undoes_wraps_even_across_a_gap() {
-        let fs = 200.0;
-        // 170 deg/s: 0.85 deg per sample, a lost stretch of 150 rows is 127.5 deg.
-        let time: Vec<f64> = (1..=2000)
-            .filter(|k| !(500..650).contains(k))
-            .map(|k| f64::from(k) / fs)
-            .collect();
-        let truth: Vec<f64> = time.iter().map(|t| 10.0 + 170.0 * t).collect();
-        let wrapped: Vec<f64> = truth.iter().map(|a| a.rem_euclid(360.0)).collect();
-        let mut out = Vec::new();
-        unwrap_deg(&time, &wrapped, &mut out);
-        for (a, b) in out.iter().zip(&truth) {
-            assert!((a - b).abs() < 1e-9, "{a} vs {b}");
-        }
-        // Backwards rotation wraps the other way.
-        let back: Vec<f64> = truth.iter().map(|a| (-a).rem_euclid(360.0)).collect();
-        unwrap_deg(&time, &back, &mut out);
-        for (a, b) in out.iter().zip(&truth) {
-            let want = out[0] - (b - truth[0]);
-            assert!((a - want).abs() < 1e-9, "{a} vs {want}");
-        }
-    }
 
     #[test]
     fn central_rate_is_exact_on_quadratics() {

@@ -192,7 +192,7 @@ impl Stage for RevolutionStage {
             )));
         }
         let mut theta = Vec::new();
-        unwrap(&radians, std::f64::consts::TAU, &mut theta);
+        unwrap(&time, &radians, std::f64::consts::TAU, &mut theta);
         let mut cut = cut_revolutions(&theta, &time, self.params.tolerance_deg.to_radians());
         let unsteady = drop_unsteady(&mut cut, self.params.rate_tolerance);
         if cut.revolutions.is_empty() {

@@ -28,9 +28,10 @@ use sagnac_engine::{
 use serde::Deserialize;
 
 use crate::columns::{numeric_columns, unit_in};
+use crate::kernels::angle::unwrap;
 use crate::kernels::delay::{
     RATE_HALF_WINDOW_S, angle_difference, central_rate, compensate, delay_fit_options,
-    delay_regressor, estimate_delay, fixed_delay, rate_change_rms, rate_noise, unwrap_deg,
+    delay_regressor, estimate_delay, fixed_delay, rate_change_rms, rate_noise,
 };
 use crate::kernels::simulate::{DEG, EARTH_RATE_RAD_S};
 use crate::units::{Kind, Unit, factor};
@@ -534,7 +535,7 @@ impl Stage for SyncStage {
         // One-row rates for interpolation (exact to a ramp corner), smoothed ones as regressor.
         let table_angle = || {
             let mut table = Vec::new();
-            unwrap_deg(&time, &wrapped, &mut table);
+            unwrap(&time, &wrapped, 360.0, &mut table);
             let mut rate = Vec::new();
             central_rate(&time, &table, half_rows, &mut rate);
             let mut local_rate = Vec::new();
