@@ -117,7 +117,7 @@ fn demo(registry: &Registry, out: &Path, mode: DemoMode) -> Result<(), String> {
     }
     outln!();
     outln!(
-        "  gyro    injected N      recovered N (1 sigma)        error   in 3 sigma   Q [arcsec] (S/sqrt(12))"
+        "  gyro    injected N      recovered N (1 sigma)        error   in 3 sigma   Q [arcsec] (w/sqrt(12))"
     );
     outln!("          [deg/sqrt(h)]   [deg/sqrt(h)]");
     for i in 0..b.num_rows() {
@@ -140,6 +140,11 @@ fn demo(registry: &Registry, out: &Path, mode: DemoMode) -> Result<(), String> {
         );
     }
     outln!();
+    if matches!(mode, DemoMode::RateBiased) {
+        outln!(
+            "(rate-biased: Q is held at the counter's w/sqrt(12) and N fitted from 64 s; see pipelines/arw_rate_biased.toml)"
+        );
+    }
     outln!("recording: {}", recording.display());
     outln!(
         "results:   {} (Allan deviation in adev.parquet, fit in fit.parquet, plots as SVG)",

@@ -28,6 +28,12 @@ pub fn preset(name: &str) -> Option<SimParams> {
             p.mode = Mode::RateBiased;
             p.duration_s = 18_000.0;
             p.inner_rate_deg_s = 60.0;
+            // The headline case has no bias instability: methods.md 9's 0.002 deg/h is,
+            // in rate-biased mode, larger than the ARW's Allan deviation beyond a minute (Gauss-
+            // Markov with 600 s: white noise of 0.0012 deg/sqrt(h), four times N, in the same
+            // octaves; flicker: 0.0013 deg/h flat against N's 0.0006 deg/h at 1000 s), so the
+            // record then measures the sum, not N. `--set bias_instability_deg_h=[...]` adds it.
+            p.bias_instability_deg_h = [0.0; 3];
         }
         _ => return None,
     }
