@@ -580,12 +580,20 @@ fn estimate_delay_on(
         influence_f[k] = fit.weights[i] * xk.iter().zip(b).map(|(u, v)| u * v).sum::<f64>();
         residuals[k] = fit.residuals[i];
     }
-    let mut influence = Vec::new();
-    if h == 0 {
-        influence = influence_f;
+    // Back through the filter. The filtered influence is zero off the fit's rows, so its
+    // transpose is zero farther than `h` from them: the spans (widened by more than `h`, and
+    // whole windows inside) give exactly the full-record transpose.
+    let influence = if h == 0 {
+        influence_f
     } else {
-        highpass_transpose(&influence_f, h, &mut influence);
-    }
+        let mut full = vec![0.0; n];
+        let mut part = Vec::new();
+        for &(a, b) in &spans {
+            highpass_transpose(&influence_f[a..b], h, &mut part);
+            full[a..b].copy_from_slice(&part);
+        }
+        full
+    };
     let block = (1.0 / dt).round() as usize;
     let (extra, sigma_q) =
         frozen_quantisation_variance(table, &residuals, &influence, quantum_deg, block);
