@@ -273,6 +273,58 @@ pub fn subtract(
     }
 }
 
+/// [`subtract`] for several channels over the same samples `phi`: `ys[c]` loses
+/// `sum_k (a_k cos k phi + b_k sin k phi)` with channel `c`'s harmonics `sets[c]` and
+/// `coeffs[c]` (as for [`subtract`]). The sines and cosines of each row's angle and their
+/// recurrence are computed once for all channels instead of once per channel.
+pub fn subtract_channels(
+    phi: &[f64],
+    ys: &mut [&mut [f64]],
+    sets: &[&[u32]],
+    coeffs: &[&[f64]],
+    scratch: &mut HarmonicScratch,
+) {
+    assert!(ys.len() == sets.len() && sets.len() == coeffs.len());
+    let kmax = sets
+        .iter()
+        .flat_map(|ks| ks.iter())
+        .copied()
+        .max()
+        .unwrap_or(0) as usize;
+    if kmax == 0 {
+        return;
+    }
+    // Dense coefficient tables over 1..=kmax, per channel.
+    let tables: Vec<(Vec<f64>, Vec<f64>)> = sets
+        .iter()
+        .zip(coeffs)
+        .map(|(ks, x)| {
+            let (mut a, mut b) = (vec![0.0; kmax + 1], vec![0.0; kmax + 1]);
+            for (i, &k) in ks.iter().enumerate() {
+                a[k as usize] += x[1 + 2 * i];
+                b[k as usize] += x[2 + 2 * i];
+            }
+            (a, b)
+        })
+        .collect();
+    for start in (0..phi.len()).step_by(BLOCK) {
+        let end = (start + BLOCK).min(phi.len());
+        scratch.start(&phi[start..end]);
+        for k in 1..=kmax {
+            scratch.step();
+            for (y, (a, b)) in ys.iter_mut().zip(&tables) {
+                let (ak, bk) = (a[k], b[k]);
+                if ak == 0.0 && bk == 0.0 {
+                    continue;
+                }
+                for ((v, c), s) in y[start..end].iter_mut().zip(&scratch.cr).zip(&scratch.ci) {
+                    *v -= ak * c + bk * s;
+                }
+            }
+        }
+    }
+}
+
 /// Amplitude and phase of `a cos + b sin` written as `A sin(k theta + phase)`
 /// (recording-format v1 convention), with first-order standard errors from those of `a`, `b`
 /// (taken as uncorrelated).
@@ -290,6 +342,32 @@ pub fn amplitude_phase(a: f64, b: f64, a_err: f64, b_err: f64) -> (f64, f64, f64
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn subtracting_channels_together_equals_one_at_a_time() {
+        let phi: Vec<f64> = (0..3000).map(|i| 0.0123 * f64::from(i) + 0.3).collect();
+        let base: Vec<f64> = (0..3000).map(|i| (f64::from(i) * 0.7).sin()).collect();
+        let sets: [&[u32]; 3] = [&[1, 3], &[], &[2, 9, 4]];
+        let coeffs: [&[f64]; 3] = [
+            &[5.0, 0.1, -0.2, 0.05, 0.3],
+            &[1.0],
+            &[0.0, 0.4, 0.1, -0.03, 0.02, 0.2, -0.1],
+        ];
+        let mut scratch = HarmonicScratch::default();
+        let mut one: Vec<Vec<f64>> = vec![base.clone(); 3];
+        for c in 0..3 {
+            subtract(&phi, &mut one[c], sets[c], coeffs[c], &mut scratch);
+        }
+        let mut all: Vec<Vec<f64>> = vec![base.clone(); 3];
+        let mut views: Vec<&mut [f64]> = all.iter_mut().map(Vec::as_mut_slice).collect();
+        subtract_channels(&phi, &mut views, &sets, &coeffs, &mut scratch);
+        for c in 0..3 {
+            for (x, y) in all[c].iter().zip(&one[c]) {
+                assert!((x - y).abs() < 1e-12, "channel {c}: {x} vs {y}");
+            }
+        }
+        assert_eq!(all[1], base, "a channel without harmonics is untouched");
+    }
     use rand::{RngExt, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 

@@ -19,7 +19,7 @@ use serde::Deserialize;
 use crate::columns::common_unit;
 use crate::kernels::angle::interval_centred;
 use crate::kernels::harmonic_fit::{
-    HarmonicScratch, HarmonicSums, accumulate, amplitude_phase, subtract,
+    HarmonicScratch, HarmonicSums, accumulate, amplitude_phase, subtract_channels,
 };
 use crate::signal::revolution::{REVOLUTION, THETA};
 use crate::signal::revolution_rows::{RevolutionSpan, revolution_rows};
@@ -474,33 +474,48 @@ impl HarmonicFit {
             }
         };
         let fallbacks = std::sync::atomic::AtomicUsize::new(0);
-        values.par_iter_mut().enumerate().for_each(|(c, y)| {
-            let mut pieces: Vec<(&mut [f64], &[f64], Option<usize>)> =
-                Vec::with_capacity(spans.len());
+        // Every channel cut into the spans and regrouped per span, so that the sines and
+        // cosines of a span's angles are computed once for all channels.
+        let mut per_span: Vec<Vec<&mut [f64]>> = (0..spans.len())
+            .map(|_| Vec::with_capacity(values.len()))
+            .collect();
+        for y in &mut values {
             let mut rest: &mut [f64] = y;
             let mut at = 0;
-            for &(s, e, rev) in &spans {
+            for (j, &(s, e, _)) in spans.iter().enumerate() {
                 let (_, tail) = std::mem::take(&mut rest).split_at_mut(s - at);
                 let (piece, tail) = tail.split_at_mut(e - s);
-                pieces.push((piece, &phi[s..e], rev));
+                per_span[j].push(piece);
                 rest = tail;
                 at = e;
             }
-            pieces.into_par_iter().for_each_init(
+        }
+        let set_refs: Vec<&[u32]> = sets.iter().map(Vec::as_slice).collect();
+        per_span
+            .into_par_iter()
+            .zip(spans.par_iter())
+            .for_each_init(
                 HarmonicScratch::default,
-                |scratch, (piece, ph, rev)| {
-                    let own = rev.and_then(|i| {
-                        let x = local(c, i);
-                        if x.is_none() && self.mode != Mode::Global {
-                            fallbacks.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                        }
-                        x
-                    });
-                    let coeffs = own.as_deref().unwrap_or(&global[c]);
-                    subtract(ph, piece, &sets[c], coeffs, scratch);
+                |scratch, (mut ys, &(s, e, rev))| {
+                    let own: Vec<Option<Vec<f64>>> = (0..ys.len())
+                        .map(|c| {
+                            rev.and_then(|i| {
+                                let x = local(c, i);
+                                if x.is_none() && self.mode != Mode::Global {
+                                    fallbacks.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                                }
+                                x
+                            })
+                        })
+                        .collect();
+                    let coeffs: Vec<&[f64]> = own
+                        .iter()
+                        .zip(global)
+                        .map(|(o, g)| o.as_deref().unwrap_or(g))
+                        .collect();
+                    subtract_channels(&phi[s..e], &mut ys, &set_refs, &coeffs, scratch);
                 },
             );
-        });
         let fallbacks = fallbacks.into_inner();
         if fallbacks > 0 {
             ctx.warn(format!("{fallbacks} revolution fits were undetermined (lost rows?) and used the global fit instead"));
