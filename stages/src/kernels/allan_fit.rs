@@ -430,6 +430,13 @@ pub(crate) fn nnls_subsets(
     best
 }
 
+/// The solution with every free term at zero.
+const NONE_FREE: NnlsSolution = NnlsSolution {
+    coeffs: [0.0; 5],
+    active: [false; 5],
+    wsse: 0.0,
+};
+
 /// NNLS of the free terms with the `fixed` ones held at their values: the fixed part of the
 /// model is moved to the left-hand side, solved for the rest, and put back (marked active).
 fn solve_with_fixed(
@@ -452,17 +459,9 @@ fn solve_with_fixed(
             .collect();
         // Every free subset may go negative (the fixed part alone over-explains the data):
         // then the free terms are all zero.
-        nnls_subsets(taus, &y_free, w, &free).unwrap_or(NnlsSolution {
-            coeffs: [0.0; 5],
-            active: [false; 5],
-            wsse: 0.0,
-        })
+        nnls_subsets(taus, &y_free, w, &free).unwrap_or(NONE_FREE)
     } else {
-        NnlsSolution {
-            coeffs: [0.0; 5],
-            active: [false; 5],
-            wsse: 0.0,
-        }
+        NONE_FREE
     };
     for (j, f) in fixed.iter().enumerate() {
         if let Some(v) = *f {

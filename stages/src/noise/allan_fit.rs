@@ -460,26 +460,20 @@ mod tests {
 
     use rand::SeedableRng;
     use rand_distr::{Distribution, StandardNormal};
-    use sagnac_engine::StageFactory;
     use sagnac_engine::schema::SAMPLE_RATE_KEY;
-    use sagnac_engine::stage::CtxSinks;
+
+    use crate::signal::test_stage::run_stage;
 
     use super::*;
 
-    fn run_stage(factory: &dyn StageFactory, params: &str, input: &Table) -> Result<Table, String> {
-        let p = sagnac_engine::StageParams::from_table(params.parse().unwrap());
-        let stage = factory
-            .create(&p, &CreateCtx::default())
-            .map_err(|e| e[0].message.clone())?;
-        stage
-            .plan(&[input.schema().clone()])
-            .map_err(|e| e.to_string())?;
-        let sinks = CtxSinks::default();
-        let ctx = ExecCtx::new("s", 1024, vec![None], &[], &sinks);
-        Ok(stage
-            .run(std::slice::from_ref(input), &ctx)
-            .map_err(|e| e.to_string())?
-            .remove(0))
+    /// The first output of a stage run on `input` (the shared test runner, which also checks
+    /// the outputs against the plan).
+    fn run_one<P: serde::de::DeserializeOwned + 'static>(
+        factory: &TypedFactory<P>,
+        params: &str,
+        input: &Table,
+    ) -> Result<Table, String> {
+        run_stage(factory, params, std::slice::from_ref(input)).map(|(mut out, _)| out.remove(0))
     }
 
     /// An `allan` table of a 1 Hz rate series (deg/h) with or without the channel's quantum.
@@ -508,7 +502,7 @@ mod tests {
             md,
         ));
         let t = Table::from_columns(schema, &[f64_array(rate)], 4096).unwrap();
-        run_stage(
+        run_one(
             &crate::noise::allan::factory(),
             "columns = [\"g\"]\ntaus = \"octave\"",
             &t,
@@ -526,7 +520,7 @@ mod tests {
                 .contains_key(&format!("{QUANTUM_KEY_PREFIX}g")),
             "allan keeps the channel's quantum"
         );
-        let fit = run_stage(
+        let fit = run_one(
             &factory(),
             "terms = [\"Q\", \"N\"]\nquantisation = \"pulse_weight\"",
             &table,
@@ -542,14 +536,14 @@ mod tests {
             "N = {n} +- {n_err}"
         );
         // A known number works without metadata; the metadata rule names what is missing.
-        let known = run_stage(&factory(), "quantisation = 0.3", &adev(None)).unwrap();
+        let known = run_one(&factory(), "quantisation = 0.3", &adev(None)).unwrap();
         assert!((known.f64_values("Q").unwrap()[0] - 0.3).abs() < 1e-12);
-        let e = run_stage(&factory(), "quantisation = \"pulse_weight\"", &adev(None)).unwrap_err();
+        let e = run_one(&factory(), "quantisation = \"pulse_weight\"", &adev(None)).unwrap_err();
         assert!(
             e.contains("channel `g`") && e.contains("quantum_arcsec.g"),
             "{e}"
         );
-        let e = run_stage(&factory(), "quantisation = \"exact\"", &adev(None)).unwrap_err();
+        let e = run_one(&factory(), "quantisation = \"exact\"", &adev(None)).unwrap_err();
         assert!(e.contains("pulse_weight"), "{e}");
     }
 }
