@@ -290,6 +290,19 @@ impl AllanFitStage {
 impl Stage for AllanFitStage {
     fn plan(&self, inputs: &[SchemaRef]) -> Result<StagePlan, PlanError> {
         let (unit, _) = Self::rate_unit(&inputs[0])?;
+        // The channels are rows, known only when running; but a table without any quantum
+        // cannot have the one asked for, which is worth saying before anything is read.
+        if self.quantisation == Quantisation::PulseWeight
+            && !inputs[0]
+                .metadata()
+                .keys()
+                .any(|k| k.starts_with(QUANTUM_KEY_PREFIX))
+        {
+            return Err(PlanError::invalid(format!(
+                "`quantisation = \"pulse_weight\"` needs the channels' pulse weights, and the input carries none (schema metadata `{QUANTUM_KEY_PREFIX}<channel>`, written by `scale` when it converts pulses); convert the counts with `scale`, or give Q in arcsec"
+            ))
+            .at_param(Some("quantisation")));
+        }
         Ok(StagePlan::new(vec![main_schema(), curve_schema(&unit)]).whole_series())
     }
 
@@ -535,13 +548,14 @@ mod tests {
             n_err > 0.0 && (n - 0.001).abs() < 4.0 * n_err,
             "N = {n} +- {n_err}"
         );
-        // A known number works without metadata; the metadata rule names what is missing.
+        // A known number works without metadata; without any quantum the plan already refuses.
         let known = run_one(&factory(), "quantisation = 0.3", &adev(None)).unwrap();
         assert!((known.f64_values("Q").unwrap()[0] - 0.3).abs() < 1e-12);
         let e = run_one(&factory(), "quantisation = \"pulse_weight\"", &adev(None)).unwrap_err();
+        assert!(e.contains("quantum_arcsec.") && e.contains("scale"), "{e}");
         assert!(
-            e.contains("channel `g`") && e.contains("quantum_arcsec.g"),
-            "{e}"
+            e.contains("at Some(\"quantisation\")"),
+            "found while planning: {e}"
         );
         let e = run_one(&factory(), "quantisation = \"exact\"", &adev(None)).unwrap_err();
         assert!(e.contains("pulse_weight"), "{e}");
