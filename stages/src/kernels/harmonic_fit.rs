@@ -246,31 +246,7 @@ pub fn subtract(
     coeffs: &[f64],
     scratch: &mut HarmonicScratch,
 ) {
-    let Some(&kmax) = ks.iter().max() else {
-        return;
-    };
-    // Dense coefficient table over 1..=kmax so the recurrence runs once per k.
-    let mut a = vec![0.0; kmax as usize + 1];
-    let mut b = vec![0.0; kmax as usize + 1];
-    for (i, &k) in ks.iter().enumerate() {
-        a[k as usize] += coeffs[1 + 2 * i];
-        b[k as usize] += coeffs[2 + 2 * i];
-    }
-    for start in (0..phi.len()).step_by(BLOCK) {
-        let end = (start + BLOCK).min(phi.len());
-        scratch.start(&phi[start..end]);
-        let y = &mut y[start..end];
-        for k in 1..=kmax as usize {
-            scratch.step();
-            let (ak, bk) = (a[k], b[k]);
-            if ak == 0.0 && bk == 0.0 {
-                continue;
-            }
-            for ((v, c), s) in y.iter_mut().zip(&scratch.cr).zip(&scratch.ci) {
-                *v -= ak * c + bk * s;
-            }
-        }
-    }
+    subtract_channels(phi, &mut [y], &[ks], &[coeffs], scratch);
 }
 
 /// [`subtract`] for several channels over the same samples `phi`: `ys[c]` loses
