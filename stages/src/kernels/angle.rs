@@ -3,6 +3,8 @@
 
 use std::f64::consts::TAU;
 
+use super::rounding;
+
 /// Unwraps angles reported modulo `period` (e.g. 360 deg, or 2 pi rad), sampled at `time`.
 ///
 /// Each step is taken as the multiple of `period` nearest to the step the previous rate
@@ -12,24 +14,47 @@ use std::f64::consts::TAU;
 /// the result stays an absolute angle (its value modulo `period` is the reported one).
 pub fn unwrap(time: &[f64], angle: &[f64], period: f64, out: &mut Vec<f64>) {
     out.clear();
-    out.reserve(angle.len());
+    let n = angle.len();
+    if n == 0 {
+        return;
+    }
+    let per_period = 1.0 / period;
+    // The decision for row k needs only the reported steps and the previous decision
+    // (predicted - candidate = previous unwrapped step * time ratio - reported step). It is
+    // first made for every row as if the previous row had not wrapped, with no dependence
+    // between rows (so the loop pipelines), and then remade in order for the rows after a
+    // wrap, once a turn at most.
+    // Row 1 has no previous rate: a step of more than half a period is a wrap.
+    out.reserve(n);
+    out.push(0.0);
+    if n >= 2 {
+        out.push(rounding::nearest((angle[0] - angle[1]) * per_period));
+    }
+    for k in 2..n {
+        let previous = angle[k - 1] - angle[k - 2];
+        let reported = angle[k] - angle[k - 1];
+        let ratio = (time[k] - time[k - 1]) / (time[k - 1] - time[k - 2]);
+        out.push(rounding::nearest(
+            (previous * ratio - reported) * per_period,
+        ));
+    }
+    // `out` holds the turns; now the unwrapped angles, in place.
     let mut offset = 0.0;
-    for (k, &raw) in angle.iter().enumerate() {
-        if k == 0 {
-            out.push(raw);
-            continue;
+    let mut previous_turns = 0.0;
+    out[0] = angle[0];
+    for k in 1..n {
+        let mut turns = out[k];
+        if previous_turns != 0.0 {
+            let previous_step = angle[k - 1] - angle[k - 2] + period * previous_turns;
+            let ratio = (time[k] - time[k - 1]) / (time[k - 1] - time[k - 2]);
+            turns =
+                rounding::nearest((previous_step * ratio - (angle[k] - angle[k - 1])) * per_period);
         }
-        let prev = out[k - 1];
-        let predicted = if k >= 2 {
-            let rate = (out[k - 1] - out[k - 2]) / (time[k - 1] - time[k - 2]);
-            prev + rate * (time[k] - time[k - 1])
-        } else {
-            prev
-        };
-        let candidate = raw + offset;
-        let turns = ((predicted - candidate) / period).round();
-        offset += period * turns;
-        out.push(raw + offset);
+        if turns != 0.0 {
+            offset += period * turns;
+        }
+        previous_turns = turns;
+        out[k] = angle[k] + offset;
     }
 }
 
@@ -61,12 +86,12 @@ pub fn interval_centred(theta: &[f64], time: &[f64], dt: f64, out: &mut Vec<f64>
 
 /// An angle step (rad) reduced to `(-pi, pi]`.
 fn wrapped_step(d: f64) -> f64 {
-    d - TAU * (d / TAU).round()
+    d - TAU * rounding::nearest(d * (1.0 / TAU))
 }
 
 /// The turn an angle (rad) is in: `floor(x / 2 pi)`.
 pub fn winding(x: f64) -> f64 {
-    (x / TAU).floor()
+    rounding::floor(x / TAU)
 }
 
 /// `x` (rad) within its turn, in `[0, 2 pi)`; consistent with [`winding`] even for angles

@@ -310,33 +310,54 @@ pub fn frozen_quantisation_variance(
 /// at the ends. The window sums are kept relative to a reference value that is renewed every
 /// few thousand rows, so accumulated angles of 1e6 deg lose no precision.
 pub fn highpass(v: &[f64], half: usize, out: &mut Vec<f64>) {
+    let [filtered] = highpass_many([v], half);
+    *out = filtered;
+}
+
+/// [`highpass`] of `M` series of one length at once, each the same to the bit as on its own.
+/// One pass over the rows moves every window: the running sums are independent chains of
+/// additions, which the processor overlaps.
+///
+/// # Panics
+/// If the series differ in length.
+pub fn highpass_many<const M: usize>(series: [&[f64]; M], half: usize) -> [Vec<f64>; M] {
     const RESET: usize = 4096;
-    let n = v.len();
-    out.clear();
-    out.reserve(n);
-    let (mut lo, mut hi) = (0usize, 0usize); // current window [lo, hi)
-    let mut reference = 0.0;
-    let mut sum = 0.0;
-    for k in 0..n {
-        let (want_lo, want_hi) = (k.saturating_sub(half), (k + half + 1).min(n));
-        if k % RESET == 0 {
-            reference = v[k];
-            lo = want_lo;
-            hi = want_hi;
-            sum = v[lo..hi].iter().map(|x| x - reference).sum();
-        } else {
-            while hi < want_hi {
-                sum += v[hi] - reference;
+    let n = series.first().map_or(0, |v| v.len());
+    assert!(series.iter().all(|v| v.len() == n));
+    let mut outs: [Vec<f64>; M] = std::array::from_fn(|_| vec![0.0; n]);
+    let (mut len, mut per_len) = (0, 0.0);
+    for k0 in (0..n).step_by(RESET) {
+        let k1 = (k0 + RESET).min(n);
+        let (mut lo, mut hi) = (k0.saturating_sub(half), (k0 + half + 1).min(n));
+        let reference: [f64; M] = std::array::from_fn(|c| series[c][k0]);
+        let mut sum: [f64; M] =
+            std::array::from_fn(|c| series[c][lo..hi].iter().map(|x| x - reference[c]).sum());
+        for k in k0..k1 {
+            // The window moves by at most one row at each end.
+            let (want_lo, want_hi) = (k.saturating_sub(half), (k + half + 1).min(n));
+            if hi < want_hi {
+                for c in 0..M {
+                    sum[c] += series[c][hi] - reference[c];
+                }
                 hi += 1;
             }
-            while lo < want_lo {
-                sum -= v[lo] - reference;
+            if lo < want_lo {
+                for c in 0..M {
+                    sum[c] -= series[c][lo] - reference[c];
+                }
                 lo += 1;
             }
+            // One division per row for all the series (and only where the window changes).
+            if hi - lo != len {
+                len = hi - lo;
+                per_len = 1.0 / len as f64;
+            }
+            for c in 0..M {
+                outs[c][k] = series[c][k] - (reference[c] + sum[c] * per_len);
+            }
         }
-        let mean = reference + sum / (hi - lo) as f64;
-        out.push(v[k] - mean);
     }
+    outs
 }
 
 /// The transpose of [`highpass`] applied to `a`: `out_j = a_j - sum_{k: j in window(k)} a_k /
@@ -381,33 +402,41 @@ pub fn informative_rows(columns: &[&[f64]], half: usize) -> Vec<usize> {
     let n = columns.first().map_or(0, |c| c.len());
     let limits: Vec<f64> = columns
         .iter()
-        .map(|c| NEGLIGIBLE * c.iter().fold(0.0f64, |m, v| m.max(v.abs())))
+        .map(|c| NEGLIGIBLE * largest_magnitude(c))
         .collect();
-    let marked: Vec<bool> = (0..n)
-        .map(|k| {
-            columns
-                .iter()
-                .zip(&limits)
-                .any(|(c, &lim)| lim > 0.0 && c[k].abs() > lim)
-        })
-        .collect();
-    // Dilate by `half` rows both ways: a forward and a backward sweep.
-    let mut keep = vec![false; n];
-    let mut last: Option<usize> = None;
+    // Every row within `half` of a marked one, in order: each marked row extends the current
+    // stretch or starts a new one.
+    let mut rows = Vec::new();
+    let mut covered = 0; // rows below this are already in `rows`
     for k in 0..n {
-        if marked[k] {
-            last = Some(k);
+        let marked = columns
+            .iter()
+            .zip(&limits)
+            .any(|(c, &lim)| c[k].abs() > lim && lim > 0.0);
+        if marked {
+            let (from, to) = (k.saturating_sub(half).max(covered), (k + half + 1).min(n));
+            rows.extend(from..to);
+            covered = covered.max(to);
         }
-        keep[k] = last.is_some_and(|l| k - l <= half);
     }
-    let mut next: Option<usize> = None;
-    for k in (0..n).rev() {
-        if marked[k] {
-            next = Some(k);
+    rows
+}
+
+/// `max |v|` (0 for an empty slice; NaN is ignored), in lanes that vectorise.
+fn largest_magnitude(v: &[f64]) -> f64 {
+    let mut m = [0.0f64; 4];
+    let mut chunks = v.chunks_exact(4);
+    for c in &mut chunks {
+        for l in 0..4 {
+            let a = c[l].abs();
+            m[l] = if a > m[l] { a } else { m[l] };
         }
-        keep[k] |= next.is_some_and(|x| x - k <= half);
     }
-    (0..n).filter(|&k| keep[k]).collect()
+    let rest = chunks
+        .remainder()
+        .iter()
+        .fold(0.0f64, |a, x| a.max(x.abs()));
+    m.iter().fold(rest, |a, &x| a.max(x))
 }
 
 /// The runs of consecutive indices in the sorted `rows`, each widened by `reach` on both sides
@@ -485,34 +514,26 @@ fn estimate_delay_on(
 ) -> Result<(DelayFit, f64), FitError> {
     let n = d.len();
     let h = highpass_rows;
-    let filter = |v: &[f64]| {
-        let mut out = Vec::new();
-        if h == 0 {
-            out.extend_from_slice(v);
-        } else {
-            highpass(v, h, &mut out);
-        }
-        out
+    let mut x = Vec::new();
+    delay_regressor(time, smooth_rate, dt, &mut x);
+    // Filtered design: theta, t, regressor (+ the constant without filtering). The filter
+    // removes the origins of theta and t, so they are filtered as they are.
+    let (theta, t): (Vec<f64>, Vec<f64>) = if h == 0 {
+        (
+            table.iter().map(|a| a - table[0]).collect(),
+            time.iter().map(|x| x - time[0]).collect(),
+        )
+    } else {
+        (Vec::new(), Vec::new())
     };
-    let theta: Vec<f64> = table.iter().map(|a| a - table[0]).collect();
-    let t: Vec<f64> = time.iter().map(|x| x - time[0]).collect();
-    let ((d_f, theta_f), (t_f, mut x_f)) = rayon::join(
-        || rayon::join(|| filter(d), || filter(&theta)),
-        || {
-            rayon::join(
-                || filter(&t),
-                || {
-                    let mut x = Vec::new();
-                    delay_regressor(time, smooth_rate, dt, &mut x);
-                    filter(&x)
-                },
-            )
-        },
-    );
+    let [theta_f, t_f, mut x_f] = if h == 0 {
+        [theta.clone(), t.clone(), x]
+    } else {
+        highpass_many([table, time, &x], h)
+    };
     let mut opts = *opts;
     let reach = (2 * h).div_ceil(opts.block_rows.max(1));
     opts.lags = opts.lags.max(reach);
-    // Filtered design: theta, t, regressor (+ the constant without filtering).
     let p = if h == 0 { 4 } else { 3 };
     let row = |x_f: &[f64], k: usize, out: &mut [f64]| {
         if h == 0 {
@@ -526,21 +547,34 @@ fn estimate_delay_on(
             out[2] = x_f[k];
         }
     };
-    // The fit's rows: all of them unfiltered, the informative ones after the high-pass.
-    let rows: Vec<usize> = if h == 0 || every_row {
-        (0..n).collect()
+    // The fit's rows: all of them unfiltered, the informative ones after the high-pass, and
+    // the runs they form widened by the filter's reach (plus the interpolation's neighbour),
+    // so that every window the fit's rows need lies whole in a span.
+    let (rows, spans): (Vec<usize>, Vec<(usize, usize)>) = if h == 0 || every_row {
+        ((0..n).collect(), vec![(0, n)])
     } else {
-        informative_rows(&[&x_f, &theta_f, &t_f], h)
+        let rows = informative_rows(&[&x_f, &theta_f, &t_f], h);
+        let spans = widened_runs(&rows, h + 2, n);
+        (rows, spans)
     };
-    let y: Vec<f64> = rows.iter().map(|&k| d_f[k]).collect();
+    // The filtered d on the spans only: a row's window is whole in its span, so the values
+    // are those of the whole record's filter (to rounding).
+    let mut y = Vec::with_capacity(rows.len());
+    let mut part = Vec::new();
+    let mut next = rows.iter().peekable();
+    for &(a, b) in &spans {
+        if h == 0 {
+            part.clear();
+            part.extend_from_slice(&d[a..b]);
+        } else {
+            highpass(&d[a..b], h, &mut part);
+        }
+        while let Some(&k) = next.next_if(|&&k| k < b) {
+            y.push(part[k - a]);
+        }
+    }
     let mut fit = robust_fit(&y, p, |i, o| row(&x_f, rows[i], o), &opts)?;
-    // The refits need the filtered secant only on the fit's rows: compute it on their runs,
-    // widened by the filter's reach (plus the interpolation's neighbour) so every window is whole.
-    let spans = if h == 0 || every_row {
-        vec![(0, n)]
-    } else {
-        widened_runs(&rows, h + 2, n)
-    };
+    // The refits need the filtered secant only on the fit's rows: compute it on the spans.
     let (mut xs, mut xs_f) = (Vec::new(), Vec::new());
     for _ in 0..2 {
         let guess = fit.coef[p - 1];
@@ -668,11 +702,15 @@ pub fn rate_change_rms(time: &[f64], table: &[f64], rate: &[f64]) -> Result<f64,
 /// difference is a second difference of the angle with variance three times a rate's). The
 /// median ignores the few rows in a spin-up or reversal.
 pub fn rate_noise(rate: &[f64], half_rows: usize) -> f64 {
+    // A median of 400 000 differences is known to 0.2 %; more rows only cost time.
+    const MEDIAN_ROWS: usize = 400_000;
     let lag = 2 * half_rows.max(1);
     if rate.len() <= lag {
         return 0.0;
     }
+    let stride = (rate.len() - lag).div_ceil(MEDIAN_ROWS).max(1);
     let mut diff: Vec<f64> = (lag..rate.len())
+        .step_by(stride)
         .map(|k| (rate[k] - rate[k - lag]).abs())
         .collect();
     let mid = diff.len() / 2;
@@ -967,6 +1005,38 @@ mod tests {
         let lhs: f64 = fta.iter().zip(&y).map(|(u, v)| u * v).sum();
         let rhs: f64 = a.iter().zip(&fy).map(|(u, v)| u * v).sum();
         assert!((lhs - rhs).abs() < 1e-10, "{lhs} vs {rhs}");
+    }
+
+    #[test]
+    fn filtering_series_together_is_filtering_each_alone() {
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        // Longer than a reset period, windows truncated at both ends.
+        let n = 10_000;
+        let series: Vec<Vec<f64>> = (0..3)
+            .map(|c| {
+                (0..n)
+                    .map(|k| 1e5 * f64::from(c) + 0.3 * f64::from(k) + rng.random::<f64>())
+                    .collect()
+            })
+            .collect();
+        let together = highpass_many([&series[0], &series[1], &series[2]], 1500);
+        for (v, got) in series.iter().zip(&together) {
+            let mut alone = Vec::new();
+            highpass(v, 1500, &mut alone);
+            assert_eq!(&alone, got);
+        }
+        let [none] = highpass_many([&[]], 3);
+        assert!(none.is_empty());
+    }
+
+    #[test]
+    fn the_largest_magnitude_is_that_of_a_plain_fold() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        for n in [0, 1, 3, 4, 5, 1001] {
+            let v: Vec<f64> = (0..n).map(|_| rng.random::<f64>() - 0.5).collect();
+            let want = v.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+            assert_eq!(largest_magnitude(&v), want, "{n}");
+        }
     }
 
     #[test]

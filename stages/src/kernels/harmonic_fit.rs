@@ -2,46 +2,115 @@
 //! through sums that can be accumulated chunk by chunk and merged (methods.md section 5).
 //!
 //! Every entry of the normal matrix is a sum of `cos j phi` or `sin j phi` for some
-//! `0 <= j <= 2 k_max` (product-to-sum identities), and the right-hand side needs
-//! `sum y cos k phi`, `sum y sin k phi` for `k <= k_max`. Those sums are all a stretch of data
-//! contributes: they are shared by every channel (same angle) and by every harmonic set, and
-//! they add, so revolutions can be summed in any grouping (global fit, sliding windows,
-//! per-revolution fits, blocks for the standard errors) from one pass over the samples.
+//! `j = |k - l|` or `k + l` of two harmonics `k, l` of the set (product-to-sum identities),
+//! and the right-hand side needs `sum y cos k phi`, `sum y sin k phi` for the harmonics `k`.
+//! Those sums are all a stretch of data contributes: they are shared by every channel (same
+//! angle) and by every subset of the harmonics, and they add, so revolutions can be summed in
+//! any grouping (global fit, sliding windows, per-revolution fits, blocks for the standard
+//! errors) from one pass over the samples. Only the sums the harmonics need are computed, so
+//! a sparse set (say k = 1, 2, 42) costs what its few sums cost, not all those up to 84.
+
+// The kernels are inlined into their AVX2 copies, where they are compiled for AVX2; without
+// the inlining they would run the baseline code inside those copies.
+#![allow(clippy::inline_always)]
 
 use nalgebra::{DMatrix, DVector};
 
-/// Samples per inner block: the recurrence arrays stay in L1 cache and the loops vectorise.
+use super::phasor::unit_phasors;
+
+/// Samples per inner block: the phasor arrays stay in L1 cache and the loops vectorise.
 const BLOCK: usize = 512;
 
-/// The sums of one stretch of samples for `channels` channels and harmonics up to `kmax`.
+/// A gap in the harmonic numbers up to which the phasors are advanced step by step (6 flops a
+/// sample per step); across a wider gap they are computed afresh (about 25).
+const MAX_STEPS: usize = 4;
+
+/// The sums of one stretch of samples for `channels` channels and a set of harmonics.
 #[derive(Debug, Clone, PartialEq)]
 pub struct HarmonicSums {
     pub kmax: usize,
     pub channels: usize,
     pub count: usize,
-    /// `[sum cos j phi, sum sin j phi]` for `j = 0..=2 kmax`.
+    /// The harmonics the sums serve (sorted, each `1..=kmax`); any subset can be solved.
+    harmonics: Vec<u32>,
+    /// The `j >= 1` of the angle sums the harmonics need (sorted).
+    trig_orders: Vec<usize>,
+    /// `[sum cos j phi, sum sin j phi]` for `j = 0..=2 kmax` (zero where not needed).
     trig: Vec<f64>,
-    /// Per channel: `sum y`, then `sum y cos k phi, sum y sin k phi` for `k = 1..=kmax`.
+    /// Per channel: `sum y`, then `sum y cos k phi, sum y sin k phi` for `k = 1..=kmax`
+    /// (zero for the `k` not among the harmonics).
     proj: Vec<f64>,
     /// Per channel: `sum y^2` (for the residual variance).
     square: Vec<f64>,
 }
 
 impl HarmonicSums {
+    /// Sums for every harmonic `1..=kmax`.
     pub fn new(kmax: usize, channels: usize) -> Self {
+        let all: Vec<u32> = (1..=kmax as u32).collect();
+        Self::for_harmonics(&all, channels)
+    }
+
+    /// Sums for the harmonics `harmonics` (any order, repeats ignored; each at least 1) and
+    /// the subsets of them.
+    ///
+    /// # Panics
+    /// If a harmonic is 0.
+    pub fn for_harmonics(harmonics: &[u32], channels: usize) -> Self {
+        let mut ks = harmonics.to_vec();
+        ks.sort_unstable();
+        ks.dedup();
+        assert!(
+            ks.first() != Some(&0),
+            "harmonic 0 is the constant, always fitted"
+        );
+        let kmax = ks.last().copied().unwrap_or(0) as usize;
+        let mut orders: Vec<usize> = ks.iter().map(|&k| k as usize).collect();
+        for &k in &ks {
+            for &l in &ks {
+                orders.push((k + l) as usize);
+                if k != l {
+                    orders.push(k.abs_diff(l) as usize);
+                }
+            }
+        }
+        orders.sort_unstable();
+        orders.dedup();
         Self {
             kmax,
             channels,
             count: 0,
+            harmonics: ks,
+            trig_orders: orders,
             trig: vec![0.0; 2 * (2 * kmax + 1)],
             proj: vec![0.0; channels * (1 + 2 * kmax)],
             square: vec![0.0; channels],
         }
     }
 
-    /// Adds another stretch's sums (same `kmax` and channel count).
+    /// Zero sums with the same harmonics and channels.
+    #[must_use]
+    pub fn empty_like(&self) -> Self {
+        Self {
+            count: 0,
+            trig: vec![0.0; self.trig.len()],
+            proj: vec![0.0; self.proj.len()],
+            square: vec![0.0; self.square.len()],
+            ..self.clone()
+        }
+    }
+
+    /// The harmonics these sums serve.
+    pub fn harmonics(&self) -> &[u32] {
+        &self.harmonics
+    }
+
+    /// Adds another stretch's sums (same harmonics and channel count).
+    ///
+    /// # Panics
+    /// If the two were made for different harmonics or channel counts.
     pub fn merge(&mut self, other: &Self) {
-        assert_eq!((self.kmax, self.channels), (other.kmax, other.channels));
+        assert!(self.channels == other.channels && self.harmonics == other.harmonics);
         self.count += other.count;
         for (a, b) in self.trig.iter_mut().zip(&other.trig) {
             *a += b;
@@ -65,7 +134,15 @@ impl HarmonicSums {
 
     /// The normal equations of channel `channel` for harmonics `ks` (each `1..=kmax`):
     /// unknowns `[a_0, a_k1, b_k1, a_k2, b_k2, ...]`.
+    ///
+    /// # Panics
+    /// If `ks` has a harmonic the sums were not made for.
     pub fn normal_equations(&self, channel: usize, ks: &[u32]) -> (DMatrix<f64>, DVector<f64>) {
+        assert!(
+            ks.iter().all(|k| self.harmonics.binary_search(k).is_ok()),
+            "harmonics {ks:?} are not all among those summed, {:?}",
+            self.harmonics
+        );
         let p = 1 + 2 * ks.len();
         let mut ata = DMatrix::zeros(p, p);
         let mut atb = DVector::zeros(p);
@@ -136,35 +213,180 @@ pub struct HarmonicScratch {
     s1: Vec<f64>,
     cr: Vec<f64>,
     ci: Vec<f64>,
+    arg: Vec<f64>,
+    /// The harmonic `j` whose phasors `e^{i j phi}` are in `(cr, ci)`.
+    order: usize,
 }
 
 impl HarmonicScratch {
+    /// Starts a block: `(c1, s1) = e^{i phi}` and `(cr, ci) = e^{i 0 phi}`.
     fn start(&mut self, phi: &[f64]) {
         let n = phi.len();
         for v in [&mut self.c1, &mut self.s1, &mut self.cr, &mut self.ci] {
             v.clear();
             v.resize(n, 0.0);
         }
-        for (i, &p) in phi.iter().enumerate() {
-            let (s, c) = p.sin_cos();
-            self.c1[i] = c;
-            self.s1[i] = s;
-            self.cr[i] = 1.0;
-            self.ci[i] = 0.0;
-        }
+        unit_phasors(phi, &mut self.c1, &mut self.s1);
+        self.cr.fill(1.0);
+        self.order = 0;
     }
 
-    /// Advances `(cr, ci)` from `e^{i j phi}` to `e^{i (j + 1) phi}`.
-    fn step(&mut self) {
-        for i in 0..self.cr.len() {
-            let (r, im) = (self.cr[i], self.ci[i]);
-            self.cr[i] = r * self.c1[i] - im * self.s1[i];
-            self.ci[i] = r * self.s1[i] + im * self.c1[i];
+    /// Brings the phasors to `e^{i (j - 1) phi}` by steps when `j` is near, or straight to
+    /// `e^{i j phi}` by a fresh evaluation; returns whether one step is still due.
+    fn approach(&mut self, phi: &[f64], j: usize) -> bool {
+        debug_assert!(j > self.order);
+        if j - self.order > MAX_STEPS {
+            self.arg.clear();
+            let jf = j as f64;
+            self.arg.extend(phi.iter().map(|p| jf * p));
+            unit_phasors(&self.arg, &mut self.cr, &mut self.ci);
+            self.order = j;
+            return false;
         }
+        while self.order + 1 < j {
+            step(&self.c1, &self.s1, &mut self.cr, &mut self.ci);
+            self.order += 1;
+        }
+        true
+    }
+}
+
+/// Partial sums per lane: the loops over a block keep `LANES` independent sums so that they
+/// vectorise without reordering a floating-point sum.
+const LANES: usize = 4;
+
+fn lane_total(x: [f64; LANES]) -> f64 {
+    (x[0] + x[1]) + (x[2] + x[3])
+}
+
+/// Advances the phasors `(cr, ci)` from `e^{i j phi}` to `e^{i (j + 1) phi}`.
+#[inline(always)]
+fn step(c1: &[f64], s1: &[f64], cr: &mut [f64], ci: &mut [f64]) {
+    for (((r, m), &a), &b) in cr.iter_mut().zip(ci.iter_mut()).zip(c1).zip(s1) {
+        let (x, y) = (*r, *m);
+        *r = x * a - y * b;
+        *m = x * b + y * a;
+    }
+}
+
+/// One pass over a block: when `STEP`, first advances the phasors `(cr, ci)` one harmonic
+/// (exactly as [`step`] does); returns `[sum cr, sum ci]` of the phasors and, per channel,
+/// `[sum y cr, sum y ci]`.
+#[inline(always)]
+fn phasor_sums<const STEP: bool, const C: usize>(
+    c1: &[f64],
+    s1: &[f64],
+    cr: &mut [f64],
+    ci: &mut [f64],
+    ys: [&[f64]; C],
+) -> ([f64; 2], [[f64; 2]; C]) {
+    let n = cr.len();
+    assert!(c1.len() == n && s1.len() == n && ci.len() == n && ys.iter().all(|y| y.len() == n));
+    let mut tr = [0.0; LANES];
+    let mut ti = [0.0; LANES];
+    let mut pr = [[0.0; LANES]; C];
+    let mut pi = [[0.0; LANES]; C];
+    let full = n - n % LANES;
+    for i in (0..full).step_by(LANES) {
+        let lanes = |v: &[f64]| -> [f64; LANES] { v[i..i + LANES].try_into().expect("lanes") };
+        let (x, y) = (lanes(cr), lanes(ci));
+        let (re, im) = if STEP {
+            let (a, b) = (lanes(c1), lanes(s1));
+            let re: [f64; LANES] = std::array::from_fn(|l| x[l] * a[l] - y[l] * b[l]);
+            let im: [f64; LANES] = std::array::from_fn(|l| x[l] * b[l] + y[l] * a[l]);
+            cr[i..i + LANES].copy_from_slice(&re);
+            ci[i..i + LANES].copy_from_slice(&im);
+            (re, im)
+        } else {
+            (x, y)
+        };
+        for l in 0..LANES {
+            tr[l] += re[l];
+            ti[l] += im[l];
+        }
+        for c in 0..C {
+            let v = lanes(ys[c]);
+            for l in 0..LANES {
+                pr[c][l] += v[l] * re[l];
+                pi[c][l] += v[l] * im[l];
+            }
+        }
+    }
+    for i in full..n {
+        let (mut re, mut im) = (cr[i], ci[i]);
+        if STEP {
+            (re, im) = (re * c1[i] - im * s1[i], re * s1[i] + im * c1[i]);
+            cr[i] = re;
+            ci[i] = im;
+        }
+        tr[0] += re;
+        ti[0] += im;
+        for c in 0..C {
+            pr[c][0] += ys[c][i] * re;
+            pi[c][0] += ys[c][i] * im;
+        }
+    }
+    let per_channel = std::array::from_fn(|c| [lane_total(pr[c]), lane_total(pi[c])]);
+    ([lane_total(tr), lane_total(ti)], per_channel)
+}
+
+/// `[sum y, sum y^2]` in lanes.
+#[inline(always)]
+fn sum_and_square(y: &[f64]) -> (f64, f64) {
+    let mut s = [0.0; LANES];
+    let mut q = [0.0; LANES];
+    let mut chunks = y.chunks_exact(LANES);
+    for chunk in &mut chunks {
+        for l in 0..LANES {
+            s[l] += chunk[l];
+            q[l] += chunk[l] * chunk[l];
+        }
+    }
+    for &v in chunks.remainder() {
+        s[0] += v;
+        q[0] += v * v;
+    }
+    (lane_total(s), lane_total(q))
+}
+
+/// Channels handled in one pass over a block (their sums stay in registers).
+const GROUP: usize = 3;
+
+/// [`phasor_sums`] for a group of up to [`GROUP`] channels, whose sums are appended to `out`.
+#[inline(always)]
+fn group_sums(
+    step: bool,
+    c1: &[f64],
+    s1: &[f64],
+    cr: &mut [f64],
+    ci: &mut [f64],
+    ys: &[&[f64]],
+    out: &mut Vec<[f64; 2]>,
+) -> [f64; 2] {
+    macro_rules! run {
+        ($c:literal) => {{
+            let group: [&[f64]; $c] = std::array::from_fn(|c| ys[c]);
+            let (t, p) = if step {
+                phasor_sums::<true, $c>(c1, s1, cr, ci, group)
+            } else {
+                phasor_sums::<false, $c>(c1, s1, cr, ci, group)
+            };
+            out.extend(p);
+            t
+        }};
+    }
+    match ys.len() {
+        0 => run!(0),
+        1 => run!(1),
+        2 => run!(2),
+        _ => run!(3),
     }
 }
 
 /// Adds the samples `phi` (rad) with channel values `columns[c]` to `sums`.
+///
+/// # Panics
+/// If the channel count differs from that of `sums`, or a column's length from `phi`'s.
 pub fn accumulate(
     phi: &[f64],
     columns: &[&[f64]],
@@ -172,69 +394,77 @@ pub fn accumulate(
     scratch: &mut HarmonicScratch,
 ) {
     assert_eq!(columns.len(), sums.channels);
+    assert!(columns.iter().all(|c| c.len() == phi.len()));
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, checked just above.
+        unsafe { accumulate_avx2(phi, columns, sums, scratch) };
+        return;
+    }
+    accumulate_portable(phi, columns, sums, scratch);
+}
+
+/// [`accumulate_portable`] compiled for AVX2: twice the lanes of the SSE2 baseline. No FMA is
+/// enabled, so the results are the same to the bit.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn accumulate_avx2(
+    phi: &[f64],
+    columns: &[&[f64]],
+    sums: &mut HarmonicSums,
+    scratch: &mut HarmonicScratch,
+) {
+    accumulate_portable(phi, columns, sums, scratch);
+}
+
+#[inline(always)]
+fn accumulate_portable(
+    phi: &[f64],
+    columns: &[&[f64]],
+    sums: &mut HarmonicSums,
+    scratch: &mut HarmonicScratch,
+) {
     let kmax = sums.kmax;
     let stride = 1 + 2 * kmax;
+    let mut per_channel = Vec::with_capacity(columns.len());
+    let mut ys: Vec<&[f64]> = Vec::with_capacity(columns.len());
     for start in (0..phi.len()).step_by(BLOCK) {
         let end = (start + BLOCK).min(phi.len());
         let block = &phi[start..end];
         scratch.start(block);
-        sums.count += block.len();
-        sums.trig[0] += block.len() as f64;
-        for (c, col) in columns.iter().enumerate() {
-            let y = &col[start..end];
-            sums.proj[c * stride] += y.iter().sum::<f64>();
-            sums.square[c] += y.iter().map(|v| v * v).sum::<f64>();
+        sums.count += end - start;
+        sums.trig[0] += (end - start) as f64;
+        ys.clear();
+        ys.extend(columns.iter().map(|c| &c[start..end]));
+        for (c, y) in ys.iter().enumerate() {
+            let (s, q) = sum_and_square(y);
+            sums.proj[c * stride] += s;
+            sums.square[c] += q;
         }
-        for j in 1..=2 * kmax {
-            scratch.step();
-            let (cs, ss) = dot_pair(&scratch.cr, &scratch.ci, None);
-            sums.trig[2 * j] += cs;
-            sums.trig[2 * j + 1] += ss;
-            if j <= kmax {
-                for (c, col) in columns.iter().enumerate() {
-                    let (yc, ys) = dot_pair(&scratch.cr, &scratch.ci, Some(&col[start..end]));
-                    sums.proj[c * stride + 2 * j - 1] += yc;
-                    sums.proj[c * stride + 2 * j] += ys;
-                }
+        for &j in &sums.trig_orders {
+            let stepping = scratch.approach(block, j);
+            let with = if sums.harmonics.binary_search(&(j as u32)).is_ok() {
+                ys.as_slice()
+            } else {
+                &[]
+            };
+            per_channel.clear();
+            let mut groups = with.chunks(GROUP);
+            let first = groups.next().unwrap_or(&[]);
+            let HarmonicScratch { c1, s1, cr, ci, .. } = scratch;
+            let t = group_sums(stepping, c1, s1, cr, ci, first, &mut per_channel);
+            for group in groups {
+                group_sums(false, c1, s1, cr, ci, group, &mut per_channel);
             }
-        }
-    }
-}
-
-/// `(sum w cr, sum w ci)` with `w = 1` when `weights` is `None`; four partial sums so the loop
-/// vectorises.
-fn dot_pair(cr: &[f64], ci: &[f64], weights: Option<&[f64]>) -> (f64, f64) {
-    let mut a = [0.0_f64; 4];
-    let mut b = [0.0_f64; 4];
-    let n = cr.len();
-    let full = n / 4 * 4;
-    match weights {
-        None => {
-            for i in (0..full).step_by(4) {
-                for l in 0..4 {
-                    a[l] += cr[i + l];
-                    b[l] += ci[i + l];
-                }
-            }
-            for i in full..n {
-                a[0] += cr[i];
-                b[0] += ci[i];
-            }
-        }
-        Some(w) => {
-            for i in (0..full).step_by(4) {
-                for l in 0..4 {
-                    a[l] += w[i + l] * cr[i + l];
-                    b[l] += w[i + l] * ci[i + l];
-                }
-            }
-            for i in full..n {
-                a[0] += w[i] * cr[i];
-                b[0] += w[i] * ci[i];
+            scratch.order = j;
+            sums.trig[2 * j] += t[0];
+            sums.trig[2 * j + 1] += t[1];
+            for (c, p) in per_channel.iter().enumerate() {
+                sums.proj[c * stride + 2 * j - 1] += p[0];
+                sums.proj[c * stride + 2 * j] += p[1];
             }
         }
     }
-    (a.iter().sum(), b.iter().sum())
 }
 
 /// Subtracts `sum_k (a_k cos k phi + b_k sin k phi)` (not the constant) from `y`, with
@@ -251,8 +481,8 @@ pub fn subtract(
 
 /// [`subtract`] for several channels over the same samples `phi`: `ys[c]` loses
 /// `sum_k (a_k cos k phi + b_k sin k phi)` with channel `c`'s harmonics `sets[c]` and
-/// `coeffs[c]` (as for [`subtract`]). The sines and cosines of each row's angle and their
-/// recurrence are computed once for all channels instead of once per channel.
+/// `coeffs[c]` (as for [`subtract`]). The sines and cosines of each row's angle are computed
+/// once for all channels instead of once per channel.
 pub fn subtract_channels(
     phi: &[f64],
     ys: &mut [&mut [f64]],
@@ -261,40 +491,73 @@ pub fn subtract_channels(
     scratch: &mut HarmonicScratch,
 ) {
     assert!(ys.len() == sets.len() && sets.len() == coeffs.len());
-    let kmax = sets
+    assert!(ys.iter().all(|y| y.len() == phi.len()));
+    // Per harmonic of any channel, its (a, b) in every channel (zero where a channel lacks it).
+    let mut ks: Vec<u32> = sets.iter().flat_map(|ks| ks.iter()).copied().collect();
+    ks.sort_unstable();
+    ks.dedup();
+    let terms: Vec<(usize, Vec<(f64, f64)>)> = ks
         .iter()
-        .flat_map(|ks| ks.iter())
-        .copied()
-        .max()
-        .unwrap_or(0) as usize;
-    if kmax == 0 {
-        return;
-    }
-    // Dense coefficient tables over 1..=kmax, per channel.
-    let tables: Vec<(Vec<f64>, Vec<f64>)> = sets
-        .iter()
-        .zip(coeffs)
-        .map(|(ks, x)| {
-            let (mut a, mut b) = (vec![0.0; kmax + 1], vec![0.0; kmax + 1]);
-            for (i, &k) in ks.iter().enumerate() {
-                a[k as usize] += x[1 + 2 * i];
-                b[k as usize] += x[2 + 2 * i];
-            }
-            (a, b)
+        .map(|&k| {
+            let per_channel = sets
+                .iter()
+                .zip(coeffs)
+                .map(|(set, x)| {
+                    set.iter()
+                        .enumerate()
+                        .filter(|&(_, &l)| l == k)
+                        .fold((0.0, 0.0), |(a, b), (i, _)| {
+                            (a + x[1 + 2 * i], b + x[2 + 2 * i])
+                        })
+                })
+                .collect();
+            (k as usize, per_channel)
         })
         .collect();
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, checked just above.
+        unsafe { subtract_terms_avx2(phi, ys, &terms, scratch) };
+        return;
+    }
+    subtract_terms(phi, ys, &terms, scratch);
+}
+
+/// [`subtract_terms`] compiled for AVX2 (no FMA: the same results to the bit).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn subtract_terms_avx2(
+    phi: &[f64],
+    ys: &mut [&mut [f64]],
+    terms: &[(usize, Vec<(f64, f64)>)],
+    scratch: &mut HarmonicScratch,
+) {
+    subtract_terms(phi, ys, terms, scratch);
+}
+
+/// The loop of [`subtract_channels`], over its harmonics in increasing order.
+#[inline(always)]
+fn subtract_terms(
+    phi: &[f64],
+    ys: &mut [&mut [f64]],
+    terms: &[(usize, Vec<(f64, f64)>)],
+    scratch: &mut HarmonicScratch,
+) {
     for start in (0..phi.len()).step_by(BLOCK) {
         let end = (start + BLOCK).min(phi.len());
-        scratch.start(&phi[start..end]);
-        for k in 1..=kmax {
-            scratch.step();
-            for (y, (a, b)) in ys.iter_mut().zip(&tables) {
-                let (ak, bk) = (a[k], b[k]);
-                if ak == 0.0 && bk == 0.0 {
+        let block = &phi[start..end];
+        scratch.start(block);
+        for (k, per_channel) in terms {
+            if scratch.approach(block, *k) {
+                step(&scratch.c1, &scratch.s1, &mut scratch.cr, &mut scratch.ci);
+            }
+            scratch.order = *k;
+            for (y, &(a, b)) in ys.iter_mut().zip(per_channel) {
+                if a == 0.0 && b == 0.0 {
                     continue;
                 }
                 for ((v, c), s) in y[start..end].iter_mut().zip(&scratch.cr).zip(&scratch.ci) {
-                    *v -= ak * c + bk * s;
+                    *v -= a * c + b * s;
                 }
             }
         }
@@ -433,6 +696,65 @@ mod tests {
     fn subtract_matches_direct_evaluation() {
         let (phi, cols) = data(1500, 3);
         let ks = [2, 3, 12];
+        let coeffs = [9.0, 0.1, -0.2, 0.3, 0.05, -0.01, 0.02];
+        let mut y = cols[0].clone();
+        subtract(&phi, &mut y, &ks, &coeffs, &mut HarmonicScratch::default());
+        for (i, p) in phi.iter().enumerate() {
+            let mut fit = 0.0;
+            for (j, &k) in ks.iter().enumerate() {
+                let k = f64::from(k);
+                fit += coeffs[1 + 2 * j] * (k * p).cos() + coeffs[2 + 2 * j] * (k * p).sin();
+            }
+            assert!((y[i] - (cols[0][i] - fit)).abs() < 1e-10);
+        }
+    }
+
+    #[test]
+    fn a_sparse_set_is_summed_and_solved_as_the_dense_one() {
+        // k = 40 and 84 are reached by fresh evaluations, 1..4 and 41..44 by steps.
+        let ks = [1, 2, 42];
+        let (phi, mut cols) = data(5000, 4);
+        for (c, y) in cols.iter_mut().enumerate() {
+            for (v, p) in y.iter_mut().zip(&phi) {
+                *v += 0.3 * (42.0 * p + f64::from(c as u32)).sin();
+            }
+        }
+        let refs: Vec<&[f64]> = cols.iter().map(Vec::as_slice).collect();
+        let mut sparse = HarmonicSums::for_harmonics(&[42, 2, 1, 2], 2);
+        let mut dense = HarmonicSums::new(42, 2);
+        let mut scratch = HarmonicScratch::default();
+        accumulate(&phi, &refs, &mut sparse, &mut scratch);
+        accumulate(&phi, &refs, &mut dense, &mut scratch);
+        assert_eq!(sparse.harmonics(), &ks);
+        let x = design(&phi, &ks);
+        for (c, y) in cols.iter().enumerate() {
+            let (a, rss_a) = sparse.solve(c, &ks).unwrap();
+            let (b, rss_b) = dense.solve(c, &ks).unwrap();
+            let oracle = x
+                .clone()
+                .svd(true, true)
+                .solve(&DVector::from_column_slice(y), 1e-14)
+                .unwrap();
+            for ((u, v), w) in a.iter().zip(&b).zip(oracle.iter()) {
+                assert!((u - v).abs() < 1e-10 && (u - w).abs() < 1e-9, "{u} {v} {w}");
+            }
+            assert!((rss_a - rss_b).abs() < 1e-8 * rss_b);
+            // Any subset is served too.
+            assert!(sparse.solve(c, &[42]).is_some());
+        }
+    }
+
+    #[test]
+    #[should_panic(expected = "not all among those summed")]
+    fn a_harmonic_that_was_not_summed_is_refused() {
+        let sums = HarmonicSums::for_harmonics(&[1, 5], 1);
+        let _ = sums.normal_equations(0, &[1, 3]);
+    }
+
+    #[test]
+    fn subtracting_a_sparse_set_matches_direct_evaluation() {
+        let (phi, cols) = data(2100, 5);
+        let ks = [3, 40, 41];
         let coeffs = [9.0, 0.1, -0.2, 0.3, 0.05, -0.01, 0.02];
         let mut y = cols[0].clone();
         subtract(&phi, &mut y, &ks, &coeffs, &mut HarmonicScratch::default());

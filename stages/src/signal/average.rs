@@ -15,6 +15,7 @@ use serde::Deserialize;
 
 use crate::columns::numeric_columns;
 use crate::kernels::block_mean::{block_layout, block_means};
+use crate::kernels::rounding;
 
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -167,7 +168,7 @@ impl Stage for Average {
         let mut prev: Option<u64> = None;
         for (row, &t) in time.iter().enumerate() {
             let x = (t - t0) * l.fs;
-            let k = x.round();
+            let k = rounding::nearest(x);
             if !x.is_finite() || (x - k).abs() > 0.25 || k < 0.0 {
                 return Err(StageError::data(format!(
                     "row {row} (time {t} s) is off the {} Hz sample grid",

@@ -19,6 +19,7 @@ use serde::Deserialize;
 use crate::columns::numeric_columns;
 use crate::kernels::block_mean::block_layout;
 use crate::kernels::polynomial_trend::{Trend, fit_trend};
+use crate::kernels::rounding;
 
 /// Name of the revolution-index column the `revolution` stage adds.
 pub const REVOLUTION_COLUMN: &str = "revolution";
@@ -233,38 +234,73 @@ fn coefficients_schema(unit: Option<&str>) -> SchemaRef {
     ]))
 }
 
+/// The rows of one block, as ascending half-open ranges.
+type BlockRows = Vec<(usize, usize)>;
+
+/// Rows in a block.
+fn row_count(block: &[(usize, usize)]) -> usize {
+    block.iter().map(|&(s, e)| e - s).sum()
+}
+
+/// The mean of `v` over a block's rows (summed in row order).
+fn block_mean(v: &[f64], block: &[(usize, usize)]) -> f64 {
+    let sum = block
+        .iter()
+        .flat_map(|&(s, e)| &v[s..e])
+        .fold(0.0, |a, x| a + x);
+    sum / row_count(block) as f64
+}
+
 /// Blocks of `n` whole revolutions: row ranges of complete blocks. A revolution is complete
 /// when it has at least 90 % of the median row count of all revolutions (a few lost rows
 /// allowed; the cut first and last revolutions are not); a block needs `n` consecutive
 /// complete revolutions, counted from the first complete one.
-fn revolution_blocks(rev: &UInt32Array, n: u32) -> Vec<Vec<usize>> {
-    let mut rows_of: BTreeMap<u32, Vec<usize>> = BTreeMap::new();
-    for i in 0..rev.len() {
-        if rev.is_valid(i) {
-            rows_of.entry(rev.value(i)).or_default().push(i);
+fn revolution_blocks(rev: &UInt32Array, n: u32) -> Vec<BlockRows> {
+    // A revolution is normally one run of rows; runs are what is collected.
+    let mut runs_of: BTreeMap<u32, BlockRows> = BTreeMap::new();
+    let values = rev.values();
+    let mut i = 0;
+    while i < rev.len() {
+        if rev.is_null(i) {
+            i += 1;
+            continue;
         }
+        let r = values[i];
+        let mut j = i + 1;
+        while j < rev.len() && values[j] == r && rev.is_valid(j) {
+            j += 1;
+        }
+        runs_of.entry(r).or_default().push((i, j));
+        i = j;
     }
-    if rows_of.is_empty() {
+    if runs_of.is_empty() {
         return Vec::new();
     }
-    let mut counts: Vec<usize> = rows_of.values().map(Vec::len).collect();
+    let mut counts: Vec<usize> = runs_of.values().map(|v| row_count(v)).collect();
     counts.sort_unstable();
     let median = counts[counts.len() / 2];
     let complete = |r: u32| {
-        rows_of
+        runs_of
             .get(&r)
-            .is_some_and(|v| v.len() as f64 >= 0.9 * median as f64)
+            .is_some_and(|v| row_count(v) as f64 >= 0.9 * median as f64)
     };
-    let Some(&first) = rows_of.keys().find(|&&r| complete(r)) else {
+    let Some(&first) = runs_of.keys().find(|&&r| complete(r)) else {
         return Vec::new();
     };
-    let last = *rows_of.keys().next_back().expect("non-empty");
+    let last = *runs_of.keys().next_back().expect("non-empty");
     let mut blocks = Vec::new();
     let mut start = first;
     while u64::from(start) + u64::from(n) - 1 <= u64::from(last) {
         let revs = start..start + n;
         if revs.clone().all(complete) {
-            blocks.push(revs.flat_map(|r| rows_of[&r].iter().copied()).collect());
+            let mut block: BlockRows = Vec::new();
+            for &(s, e) in revs.flat_map(|r| runs_of[&r].iter()) {
+                match block.last_mut() {
+                    Some(last) if last.1 == s => last.1 = e,
+                    _ => block.push((s, e)),
+                }
+            }
+            blocks.push(block);
         }
         start += n;
     }
@@ -311,11 +347,11 @@ impl Stage for Detrend {
         }
 
         // Row sets of the blocks.
-        let block_rows: Vec<Vec<usize>> = if let Some(len) = l.block_len {
+        let block_rows: Vec<BlockRows> = if let Some(len) = l.block_len {
             let mut index = Vec::with_capacity(time.len());
             for (row, &t) in time.iter().enumerate() {
                 let x = (t - t_min) * l.fs;
-                let k = x.round();
+                let k = rounding::nearest(x);
                 if !x.is_finite() || (x - k).abs() > 0.25 {
                     return Err(StageError::data(format!(
                         "row {row} (time {t} s) is off the {} Hz sample grid",
@@ -331,11 +367,7 @@ impl Stage for Detrend {
                     layout.dropped_rows
                 ));
             }
-            layout
-                .ranges
-                .iter()
-                .map(|&(s, e)| (s..e).collect())
-                .collect()
+            layout.ranges.iter().map(|&range| vec![range]).collect()
         } else {
             let n = self.params.revolutions.expect("revolution mode");
             let rev = input.column(REVOLUTION_COLUMN)?;
@@ -344,7 +376,7 @@ impl Stage for Detrend {
                 .downcast_ref::<UInt32Array>()
                 .ok_or_else(|| StageError::Internal("revolution column is not UInt32".into()))?;
             let blocks = revolution_blocks(rev, n);
-            let fitted_rows: usize = blocks.iter().map(Vec::len).sum();
+            let fitted_rows: usize = blocks.iter().map(|b| row_count(b)).sum();
             if fitted_rows < time.len() {
                 ctx.warn(format!(
                     "{} rows outside complete blocks of {n} revolutions are detrended but not fitted",
@@ -356,10 +388,7 @@ impl Stage for Detrend {
         // Block time: the mean of the sample times present. A block's mean value is the
         // average over its present rows, whose centre is the mean of their times (not the
         // nominal block centre when rows were lost); for a linear trend the two agree exactly.
-        let block_time: Vec<f64> = block_rows
-            .iter()
-            .map(|rows| rows.iter().map(|&k| time[k]).sum::<f64>() / rows.len() as f64)
-            .collect();
+        let block_time: Vec<f64> = block_rows.iter().map(|b| block_mean(&time, b)).collect();
 
         // Columns are independent: one task each.
         let per_column: Vec<Result<DetrendedColumn, StageError>> = l
@@ -372,10 +401,7 @@ impl Stage for Detrend {
                         "column `{c}` is not finite at row {k}"
                     )));
                 }
-                let means: Vec<f64> = block_rows
-                    .iter()
-                    .map(|rows| rows.iter().map(|&k| v[k]).sum::<f64>() / rows.len() as f64)
-                    .collect();
+                let means: Vec<f64> = block_rows.iter().map(|b| block_mean(&v, b)).collect();
                 let trend = fit_trend(&block_time, &means, self.params.order, t_min, t_max)
                     .map_err(|e| StageError::data(format!("column `{c}`: {e}")))?;
                 let residual: Vec<f64> = time

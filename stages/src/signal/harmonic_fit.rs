@@ -324,7 +324,8 @@ impl Stage for HarmonicFit {
             return Err(StageError::data("the input has no complete revolution"));
         }
         let sets = self.harmonic_sets(inputs)?;
-        let kmax = sets.iter().flatten().copied().max().unwrap_or(0) as usize;
+        let union: Vec<u32> = sets.iter().flatten().copied().collect();
+        let empty = HarmonicSums::for_harmonics(&union, self.params.columns.len());
         let values: Vec<Vec<f64>> = self
             .params
             .columns
@@ -335,13 +336,13 @@ impl Stage for HarmonicFit {
         let per_rev: Vec<HarmonicSums> = revs
             .par_iter()
             .map_init(HarmonicScratch::default, |scratch, r| {
-                let mut sums = HarmonicSums::new(kmax, refs.len());
+                let mut sums = empty.empty_like();
                 let cols: Vec<&[f64]> = refs.iter().map(|c| &c[r.start_row..r.end_row]).collect();
                 accumulate(&phi[r.start_row..r.end_row], &cols, &mut sums, scratch);
                 sums
             })
             .collect();
-        let mut global = HarmonicSums::new(kmax, refs.len());
+        let mut global = empty.empty_like();
         for s in &per_rev {
             global.merge(s);
         }
@@ -393,11 +394,10 @@ impl HarmonicFit {
             ));
             return nan();
         }
-        let (kmax, channels) = (per_rev[0].kmax, per_rev[0].channels);
         let blocks: Vec<HarmonicSums> = (0..g)
             .map(|b| {
                 let (s, e) = (b * per_rev.len() / g, (b + 1) * per_rev.len() / g);
-                let mut sum = HarmonicSums::new(kmax, channels);
+                let mut sum = per_rev[0].empty_like();
                 for r in &per_rev[s..e] {
                     sum.merge(r);
                 }
@@ -465,7 +465,7 @@ impl HarmonicFit {
                 Mode::Window(w) => {
                     let start = i.saturating_sub(w / 2).min(revs.len().saturating_sub(w));
                     let end = (start + w).min(revs.len());
-                    let mut sum = HarmonicSums::new(per_rev[i].kmax, per_rev[i].channels);
+                    let mut sum = per_rev[i].empty_like();
                     for s in &per_rev[start..end] {
                         sum.merge(s);
                     }

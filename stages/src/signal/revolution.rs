@@ -14,6 +14,7 @@ use serde::Deserialize;
 use crate::columns::unit_in;
 use crate::kernels::angle::{unwrap, wrap_tau};
 use crate::kernels::revolution::{Revolution, RevolutionCut, cut_revolutions};
+use crate::kernels::rounding;
 use crate::units::{Kind, Unit};
 
 /// What happens to rows that are in no complete revolution.
@@ -244,16 +245,17 @@ impl RevolutionStage {
         theta: &[f64],
         batch_rows: usize,
     ) -> Result<Table, StageError> {
+        const NONE: u32 = u32::MAX;
         let schema = self.main_schema(input.schema());
         let n = theta.len();
-        // Revolution of each row (None = incomplete).
-        let mut rev_of: Vec<Option<u32>> = vec![None; n];
+        // Revolution of each row (`NONE` = incomplete).
+        let mut rev_of: Vec<u32> = vec![NONE; n];
         for (i, r) in cut.revolutions.iter().enumerate() {
-            let idx =
-                u32::try_from(i).map_err(|_| StageError::data("more than 4e9 revolutions"))?;
-            for slot in &mut rev_of[r.start_row..r.end_row] {
-                *slot = Some(idx);
-            }
+            let idx = u32::try_from(i)
+                .ok()
+                .filter(|&i| i != NONE)
+                .ok_or_else(|| StageError::data("more than 4e9 revolutions"))?;
+            rev_of[r.start_row..r.end_row].fill(idx);
         }
         let ranges: Vec<(usize, usize)> = match self.params.incomplete {
             Incomplete::Drop => cut
@@ -278,7 +280,13 @@ impl RevolutionStage {
                     let end = (start + batch_rows.max(1)).min(e);
                     let slice = batch.slice(start - b0, end - start);
                     let mut columns: Vec<ArrayRef> = slice.columns().to_vec();
-                    columns.push(Arc::new(UInt32Array::from(rev_of[start..end].to_vec())));
+                    let revs = &rev_of[start..end];
+                    let revs = if revs.contains(&NONE) {
+                        revs.iter().map(|&r| (r != NONE).then_some(r)).collect()
+                    } else {
+                        UInt32Array::from(revs.to_vec())
+                    };
+                    columns.push(Arc::new(revs));
                     columns.push(Arc::new(Float64Array::from_iter_values(
                         theta[start..end].iter().map(|&a| wrap_tau(a)),
                     )));
@@ -342,7 +350,7 @@ fn segments_table(
     let missing = |r: &Revolution| -> u64 {
         let Some(fs) = fs else { return 0 };
         (r.start_row + 1..r.end_row)
-            .map(|i| ((time[i] - time[i - 1]) * fs).round() as u64)
+            .map(|i| rounding::nearest((time[i] - time[i - 1]) * fs) as u64)
             .map(|steps| steps.saturating_sub(1))
             .sum()
     };
