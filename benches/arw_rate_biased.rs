@@ -17,6 +17,11 @@ use sagnac_engine::stage::CreateCtx;
 use sagnac_stages::io::recording::recording_table;
 use sagnac_stages::kernels::simulate::{Mode, SimParams, simulate};
 
+/// Large buffers are kept for reuse instead of being mapped afresh each time (see
+/// `sagnac_engine::memory`).
+#[global_allocator]
+static ALLOCATOR: sagnac_engine::memory::ReusingAllocator = sagnac_engine::memory::ReusingAllocator;
+
 fn recording(path: &Path) {
     let params = SimParams {
         seed: 1,

@@ -14,6 +14,11 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand, ValueEnum};
 use sagnac_engine::Registry;
+
+/// Large buffers are kept for reuse instead of being mapped afresh each time (see
+/// `sagnac_engine::memory`).
+#[global_allocator]
+static ALLOCATOR: sagnac_engine::memory::ReusingAllocator = sagnac_engine::memory::ReusingAllocator;
 use sagnac_engine::diagnostic::{Diagnostic, did_you_mean};
 use sagnac_engine::runner::{RunFailure, RunRequest, prepare, run};
 

@@ -10,6 +10,7 @@ pub mod diagnostic;
 pub mod error;
 pub mod exec;
 pub mod graph;
+pub mod memory;
 pub mod output;
 pub mod plan;
 pub mod plugin;

@@ -108,6 +108,26 @@ impl Table {
         }
     }
 
+    /// One numeric column as its `f64` chunks, without copying a `Float64` column (integers and
+    /// f32 are converted), for loops that need not see the column in one piece.
+    pub fn f64_chunks(&self, name: &str) -> Result<Vec<Float64Array>, StageError> {
+        self.column_chunks(name)
+            .ok_or_else(|| StageError::Internal(format!("column `{name}` missing at run time")))?
+            .into_iter()
+            .map(|chunk| {
+                let c = if chunk.data_type() == &DataType::Float64 {
+                    chunk
+                } else {
+                    cast(&chunk, &DataType::Float64)?
+                };
+                c.as_any()
+                    .downcast_ref::<Float64Array>()
+                    .cloned()
+                    .ok_or_else(|| StageError::Internal("cast to Float64 failed".into()))
+            })
+            .collect()
+    }
+
     /// One numeric column as contiguous `f64` values (integers and f32 are converted).
     pub fn f64_values(&self, name: &str) -> Result<Vec<f64>, StageError> {
         let mut out = Vec::with_capacity(self.num_rows());
@@ -150,6 +170,26 @@ mod tests {
     use super::*;
     use arrow::array::Int64Array;
     use arrow::datatypes::{Field, Schema};
+
+    #[test]
+    fn f64_chunks_are_the_chunks_converted() {
+        let schema = Arc::new(Schema::new(vec![Field::new("b", DataType::Int64, false)]));
+        let batches: Vec<RecordBatch> = [vec![1, 2], vec![3]]
+            .into_iter()
+            .map(|v| {
+                RecordBatch::try_new(
+                    schema.clone(),
+                    vec![Arc::new(Int64Array::from(v)) as ArrayRef],
+                )
+                .unwrap()
+            })
+            .collect();
+        let t = Table::new(schema, batches).unwrap();
+        let chunks = t.f64_chunks("b").unwrap();
+        let values: Vec<Vec<f64>> = chunks.iter().map(|c| c.values().to_vec()).collect();
+        assert_eq!(values, vec![vec![1.0, 2.0], vec![3.0]]);
+        assert!(t.f64_chunks("nope").is_err());
+    }
 
     #[test]
     fn columns_are_chunked_without_copying_and_read_back() {

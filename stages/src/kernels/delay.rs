@@ -464,7 +464,7 @@ fn widened_runs(rows: &[usize], reach: usize, n: usize) -> Vec<(usize, usize)> {
 /// (where the rate changes) and survives the filter; drift slower than the window does not.
 /// `highpass_rows = 0` fits the unfiltered model.
 ///
-/// Steps: a first fit with the smoothed rate `smooth_rate` as regressor (gap corrected), then
+/// Steps: a first fit with `regressor`, the [`delay_regressor`] of the smoothed rate, then
 /// two refits with the exact [`secant_regressor`] at the current estimate, all on the
 /// [`informative_rows`] of the filtered design. The standard error
 /// is the sandwich one (Bartlett reach at least the filter's span) plus
@@ -478,7 +478,7 @@ pub fn estimate_delay(
     time: &[f64],
     d: &[f64],
     table: &[f64],
-    smooth_rate: &[f64],
+    regressor: &[f64],
     local_rate: &[f64],
     dt: f64,
     quantum_deg: f64,
@@ -489,7 +489,7 @@ pub fn estimate_delay(
         time,
         d,
         table,
-        (smooth_rate, local_rate),
+        (regressor, local_rate),
         dt,
         quantum_deg,
         highpass_rows,
@@ -505,7 +505,7 @@ fn estimate_delay_on(
     time: &[f64],
     d: &[f64],
     table: &[f64],
-    (smooth_rate, local_rate): (&[f64], &[f64]),
+    (regressor, local_rate): (&[f64], &[f64]),
     dt: f64,
     quantum_deg: f64,
     highpass_rows: usize,
@@ -514,8 +514,6 @@ fn estimate_delay_on(
 ) -> Result<(DelayFit, f64), FitError> {
     let n = d.len();
     let h = highpass_rows;
-    let mut x = Vec::new();
-    delay_regressor(time, smooth_rate, dt, &mut x);
     // Filtered design: theta, t, regressor (+ the constant without filtering). The filter
     // removes the origins of theta and t, so they are filtered as they are.
     let (theta, t): (Vec<f64>, Vec<f64>) = if h == 0 {
@@ -527,9 +525,9 @@ fn estimate_delay_on(
         (Vec::new(), Vec::new())
     };
     let [theta_f, t_f, mut x_f] = if h == 0 {
-        [theta.clone(), t.clone(), x]
+        [theta.clone(), t.clone(), regressor.to_vec()]
     } else {
-        highpass_many([table, time, &x], h)
+        highpass_many([table, time, regressor], h)
     };
     let mut opts = *opts;
     let reach = (2 * h).div_ceil(opts.block_rows.max(1));
@@ -673,9 +671,10 @@ pub fn fixed_delay(
 /// this is the signal that makes `tau` observable.
 ///
 /// An rms needs no row-by-row fit: it is taken on every `ceil(n / RMS_ROWS)`-th row (at
-/// 200 Hz and 5 h, every 9th, 45 ms apart, which still samples a 2 s spin-up 44 times).
+/// 200 Hz and 5 h, every 36th, 0.18 s apart, which still samples a 2 s spin-up 11 times; the
+/// rms is a detection statistic, compared with ten times the rate noise).
 pub fn rate_change_rms(time: &[f64], table: &[f64], rate: &[f64]) -> Result<f64, FitError> {
-    const RMS_ROWS: usize = 400_000;
+    const RMS_ROWS: usize = 100_000;
     let stride = rate.len().div_ceil(RMS_ROWS).max(1);
     let rows: Vec<usize> = (0..rate.len()).step_by(stride).collect();
     let y: Vec<f64> = rows.iter().map(|&k| rate[k]).collect();
@@ -868,11 +867,13 @@ mod tests {
         assert!((robust.delay_s - 1e-3).abs() < 1e-6, "{}", robust.delay_s);
         let mut local = Vec::new();
         central_rate(&time, &table, 1, &mut local);
+        let mut regressor = Vec::new();
+        delay_regressor(&time, &rate, 0.005, &mut regressor);
         let (exact, _) = estimate_delay(
             &time,
             &d,
             &table,
-            &rate,
+            &regressor,
             &local,
             0.005,
             1e-5,
@@ -1085,12 +1086,14 @@ mod tests {
         central_rate(&time, &table, 20, &mut rate);
         central_rate(&time, &table, 1, &mut local);
         angle_difference(&time, &inc, &table, &local, dt, &mut d);
+        let mut regressor = Vec::new();
+        delay_regressor(&time, &rate, dt, &mut regressor);
         let fit = |every: bool| {
             estimate_delay_on(
                 &time,
                 &d,
                 &table,
-                (&rate, &local),
+                (&regressor, &local),
                 dt,
                 1e-4,
                 400,
@@ -1135,12 +1138,14 @@ mod tests {
         central_rate(&time, &table, 1, &mut local);
         let mut d = Vec::new();
         angle_difference(&time, &inc, &table, &local, 0.005, &mut d);
+        let mut regressor = Vec::new();
+        delay_regressor(&time, &rate, 0.005, &mut regressor);
         let est = |h: usize| {
             estimate_delay(
                 &time,
                 &d,
                 &table,
-                &rate,
+                &regressor,
                 &local,
                 0.005,
                 1e-5,

@@ -30,7 +30,10 @@ pub fn encode_rgb(width: u32, height: u32, rgb: &[u8]) -> Vec<u8> {
             filtered.push(b.wrapping_sub(left));
         }
     }
-    let mut z = ZlibEncoder::new(Vec::new(), flate2::Compression::new(6));
+    // Level 3: on a recipe's plots within 10 % of level 6's size in two thirds of its time
+    // (the adev plot: 72 KB in 36 ms at level 6, 78 KB in 25 ms at level 3, 140 KB in 15 ms at
+    // level 1).
+    let mut z = ZlibEncoder::new(Vec::new(), flate2::Compression::new(3));
     z.write_all(&filtered).expect("writing to memory");
     chunk(&mut out, *b"IDAT", &z.finish().expect("writing to memory"));
     chunk(&mut out, *b"IEND", &[]);

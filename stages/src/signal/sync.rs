@@ -450,11 +450,8 @@ impl Stage for SyncStage {
             .resolve(input.schema())
             .map_err(|e| StageError::Internal(e.to_string()))?;
         let p = &self.params;
-        let time: Vec<f64> = input
-            .f64_values(&p.time)?
-            .into_iter()
-            .map(|t| t * r.time_to_s)
-            .collect();
+        let mut time = input.f64_values(&p.time)?;
+        scale_in_place(&mut time, r.time_to_s);
         let n = time.len();
         if n < 10 {
             return Err(StageError::data(format!(
@@ -469,11 +466,8 @@ impl Stage for SyncStage {
                 time[k]
             )));
         }
-        let wrapped: Vec<f64> = input
-            .f64_values(&p.angle)?
-            .into_iter()
-            .map(|a| a * r.angle_to_deg)
-            .collect();
+        let mut wrapped = input.f64_values(&p.angle)?;
+        scale_in_place(&mut wrapped, r.angle_to_deg);
         if let Some(k) = wrapped.iter().position(|a| !a.is_finite()) {
             return Err(StageError::data(format!(
                 "column `{}` is not finite at row {k}",
@@ -504,15 +498,23 @@ impl Stage for SyncStage {
         let gyro_angle = || -> Result<Vec<f64>, StageError> {
             let mut inc = vec![0.0; n];
             for (i, c) in p.columns.iter().enumerate() {
-                let v = input.f64_values(c)?;
-                if let Some(k) = v.iter().position(|x| !x.is_finite()) {
-                    return Err(StageError::data(format!(
-                        "column `{c}` is not finite at row {k}"
-                    )));
-                }
                 let w = self.weights[i] * r.gyro_to_deg_s[i] * dt;
-                for (s, x) in inc.iter_mut().zip(&v) {
-                    *s += w * x;
+                // Chunk by chunk from the table: the columns are not copied whole.
+                let mut offset = 0;
+                for chunk in input.f64_chunks(c)? {
+                    let v = chunk.values();
+                    let mut finite = true;
+                    for (s, &x) in inc[offset..offset + v.len()].iter_mut().zip(v.iter()) {
+                        finite &= x.is_finite();
+                        *s += w * x;
+                    }
+                    if !finite {
+                        let k = offset + v.iter().position(|x| !x.is_finite()).expect("one");
+                        return Err(StageError::data(format!(
+                            "column `{c}` is not finite at row {k}"
+                        )));
+                    }
+                    offset += v.len();
                 }
             }
             if let Some((wn, wu)) = earth {
@@ -536,10 +538,12 @@ impl Stage for SyncStage {
         let table_angle = || {
             let mut table = Vec::new();
             unwrap(&time, &wrapped, 360.0, &mut table);
-            let mut rate = Vec::new();
-            central_rate(&time, &table, half_rows, &mut rate);
-            let mut local_rate = Vec::new();
-            central_rate(&time, &table, 1, &mut local_rate);
+            let rate_over = |half: usize| {
+                let mut rate = Vec::new();
+                central_rate(&time, &table, half, &mut rate);
+                rate
+            };
+            let (rate, local_rate) = rayon::join(|| rate_over(half_rows), || rate_over(1));
             (table, rate, local_rate)
         };
         let (inc, (table, rate, local_rate)) = rayon::join(gyro_angle, table_angle);
@@ -575,7 +579,7 @@ impl Stage for SyncStage {
                     &time,
                     &d,
                     &table,
-                    &rate,
+                    &regressor,
                     &local_rate,
                     dt,
                     r.quantum_deg,
@@ -676,6 +680,15 @@ impl Stage for SyncStage {
         let diff_cols: Vec<ArrayRef> = vec![pick(&time), before, after];
         let difference = Table::from_columns(difference_schema(), &diff_cols, ctx.batch_rows)?;
         Ok(vec![main, delay, difference])
+    }
+}
+
+/// `v *= factor`, skipped for the common factor 1.
+fn scale_in_place(v: &mut [f64], factor: f64) {
+    if factor != 1.0 {
+        for x in v {
+            *x *= factor;
+        }
     }
 }
 
