@@ -128,6 +128,29 @@ impl Table {
             .collect()
     }
 
+    /// Rows `rows` of one numeric column as contiguous `f64` values (integers and f32 are
+    /// converted), copying only those rows.
+    ///
+    /// # Panics
+    /// If the range is not within the table's rows.
+    pub fn f64_range(
+        &self,
+        name: &str,
+        rows: std::ops::Range<usize>,
+    ) -> Result<Vec<f64>, StageError> {
+        assert!(rows.start <= rows.end && rows.end <= self.num_rows());
+        let mut out = Vec::with_capacity(rows.len());
+        let mut offset = 0;
+        for chunk in self.f64_chunks(name)? {
+            let (s, e) = (rows.start.max(offset), rows.end.min(offset + chunk.len()));
+            if s < e {
+                out.extend_from_slice(&chunk.values()[s - offset..e - offset]);
+            }
+            offset += chunk.len();
+        }
+        Ok(out)
+    }
+
     /// One numeric column as contiguous `f64` values (integers and f32 are converted).
     pub fn f64_values(&self, name: &str) -> Result<Vec<f64>, StageError> {
         let mut out = Vec::with_capacity(self.num_rows());
@@ -189,6 +212,9 @@ mod tests {
         let values: Vec<Vec<f64>> = chunks.iter().map(|c| c.values().to_vec()).collect();
         assert_eq!(values, vec![vec![1.0, 2.0], vec![3.0]]);
         assert!(t.f64_chunks("nope").is_err());
+        assert_eq!(t.f64_range("b", 1..3).unwrap(), vec![2.0, 3.0]);
+        assert_eq!(t.f64_range("b", 0..1).unwrap(), vec![1.0]);
+        assert!(t.f64_range("b", 2..2).unwrap().is_empty());
     }
 
     #[test]

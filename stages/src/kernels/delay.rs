@@ -18,6 +18,8 @@
 //! Functions here are plain slice kernels; the `sync` stage decides observability and builds
 //! the axis increments from the gyro columns.
 
+use rayon::prelude::*;
+
 use crate::kernels::robust_ls::{FitError, RobustFit, RobustOptions, robust_fit, robust_fit_from};
 
 /// Half width of the central difference that gives the table rate, s (methods.md 4).
@@ -325,38 +327,50 @@ pub fn highpass_many<const M: usize>(series: [&[f64]; M], half: usize) -> [Vec<f
     let n = series.first().map_or(0, |v| v.len());
     assert!(series.iter().all(|v| v.len() == n));
     let mut outs: [Vec<f64>; M] = std::array::from_fn(|_| vec![0.0; n]);
-    let (mut len, mut per_len) = (0, 0.0);
-    for k0 in (0..n).step_by(RESET) {
-        let k1 = (k0 + RESET).min(n);
-        let (mut lo, mut hi) = (k0.saturating_sub(half), (k0 + half + 1).min(n));
-        let reference: [f64; M] = std::array::from_fn(|c| series[c][k0]);
-        let mut sum: [f64; M] =
-            std::array::from_fn(|c| series[c][lo..hi].iter().map(|x| x - reference[c]).sum());
-        for k in k0..k1 {
-            // The window moves by at most one row at each end.
-            let (want_lo, want_hi) = (k.saturating_sub(half), (k + half + 1).min(n));
-            if hi < want_hi {
-                for c in 0..M {
-                    sum[c] += series[c][hi] - reference[c];
-                }
-                hi += 1;
-            }
-            if lo < want_lo {
-                for c in 0..M {
-                    sum[c] -= series[c][lo] - reference[c];
-                }
-                lo += 1;
-            }
-            // One division per row for all the series (and only where the window changes).
-            if hi - lo != len {
-                len = hi - lo;
-                per_len = 1.0 / len as f64;
-            }
-            for c in 0..M {
-                outs[c][k] = series[c][k] - (reference[c] + sum[c] * per_len);
-            }
+    // The sums restart from scratch every RESET rows, so those stretches are independent and
+    // run in parallel with the same results.
+    let mut pieces: Vec<Vec<&mut [f64]>> = (0..n.div_ceil(RESET)).map(|_| Vec::new()).collect();
+    for out in &mut outs {
+        for (piece, chunk) in pieces.iter_mut().zip(out.chunks_mut(RESET)) {
+            piece.push(chunk);
         }
     }
+    pieces
+        .into_par_iter()
+        .enumerate()
+        .for_each(|(b, mut piece)| {
+            let k0 = b * RESET;
+            let k1 = (k0 + RESET).min(n);
+            let (mut lo, mut hi) = (k0.saturating_sub(half), (k0 + half + 1).min(n));
+            let reference: [f64; M] = std::array::from_fn(|c| series[c][k0]);
+            let mut sum: [f64; M] =
+                std::array::from_fn(|c| series[c][lo..hi].iter().map(|x| x - reference[c]).sum());
+            let (mut len, mut per_len) = (0, 0.0);
+            for k in k0..k1 {
+                // The window moves by at most one row at each end.
+                let (want_lo, want_hi) = (k.saturating_sub(half), (k + half + 1).min(n));
+                if hi < want_hi {
+                    for c in 0..M {
+                        sum[c] += series[c][hi] - reference[c];
+                    }
+                    hi += 1;
+                }
+                if lo < want_lo {
+                    for c in 0..M {
+                        sum[c] -= series[c][lo] - reference[c];
+                    }
+                    lo += 1;
+                }
+                // One division per row for all the series (and only where the window changes).
+                if hi - lo != len {
+                    len = hi - lo;
+                    per_len = 1.0 / len as f64;
+                }
+                for c in 0..M {
+                    piece[c][k - k0] = series[c][k] - (reference[c] + sum[c] * per_len);
+                }
+            }
+        });
     outs
 }
 
@@ -736,39 +750,46 @@ fn hermite(t0: f64, a0: f64, r0: f64, t1: f64, a1: f64, r1: f64, t: f64) -> f64 
 /// rate, and exact in a spin-up, where a line misses by up to `a h^2 / 8` (4e-6 deg per sample
 /// at 30 deg/s^2, 8e-4 deg across three lost rows).
 pub fn compensate(time: &[f64], table: &[f64], rate: &[f64], tau: f64, out: &mut Vec<f64>) {
+    // Rows per parallel task; each finds its starting interval by bisection.
+    const CHUNK: usize = 1 << 16;
     let n = table.len();
     out.clear();
-    out.reserve(n);
     if n == 0 {
         return;
     }
-    let mut j = 0;
-    for &tk in time {
-        let target = tk + tau;
-        if target <= time[0] {
-            out.push(table[0] + rate[0] * (target - time[0]));
-            continue;
-        }
-        if target >= time[n - 1] {
-            out.push(table[n - 1] + rate[n - 1] * (target - time[n - 1]));
-            continue;
-        }
-        while time[j + 1] < target {
-            j += 1;
-        }
-        while j > 0 && time[j] > target {
-            j -= 1;
-        }
-        out.push(hermite(
-            time[j],
-            table[j],
-            rate[j],
-            time[j + 1],
-            table[j + 1],
-            rate[j + 1],
-            target,
-        ));
-    }
+    out.resize(n, 0.0);
+    out.par_chunks_mut(CHUNK)
+        .zip(time.par_chunks(CHUNK))
+        .for_each(|(out, times)| {
+            let mut j = time
+                .partition_point(|&t| t < times[0] + tau)
+                .saturating_sub(1)
+                .min(n.saturating_sub(2));
+            for (slot, &tk) in out.iter_mut().zip(times) {
+                let target = tk + tau;
+                *slot = if target <= time[0] {
+                    table[0] + rate[0] * (target - time[0])
+                } else if target >= time[n - 1] {
+                    table[n - 1] + rate[n - 1] * (target - time[n - 1])
+                } else {
+                    while time[j + 1] < target {
+                        j += 1;
+                    }
+                    while j > 0 && time[j] > target {
+                        j -= 1;
+                    }
+                    hermite(
+                        time[j],
+                        table[j],
+                        rate[j],
+                        time[j + 1],
+                        table[j + 1],
+                        rate[j + 1],
+                        target,
+                    )
+                };
+            }
+        });
 }
 
 #[cfg(test)]
@@ -1006,6 +1027,43 @@ mod tests {
         let lhs: f64 = fta.iter().zip(&y).map(|(u, v)| u * v).sum();
         let rhs: f64 = a.iter().zip(&fy).map(|(u, v)| u * v).sum();
         assert!((lhs - rhs).abs() < 1e-10, "{lhs} vs {rhs}");
+    }
+
+    #[test]
+    fn compensation_in_parallel_chunks_matches_a_row_by_row_search() {
+        // Three chunks and more, lost rows (one gap across a chunk boundary), both ends
+        // extrapolated.
+        let time: Vec<f64> = (1..=200_000u32)
+            .filter(|k| !(65_530..65_540).contains(k) && k % 977 != 0)
+            .map(|k| f64::from(k) * 0.005)
+            .collect();
+        let table: Vec<f64> = time.iter().map(|t| 3.0 * t + 0.01 * t * t).collect();
+        let rate: Vec<f64> = time.iter().map(|t| 3.0 + 0.02 * t).collect();
+        let n = time.len();
+        for tau in [1e-3, -0.02, 0.0] {
+            let mut got = Vec::new();
+            compensate(&time, &table, &rate, tau, &mut got);
+            for (k, &tk) in time.iter().enumerate() {
+                let target = tk + tau;
+                let want = if target <= time[0] {
+                    table[0] + rate[0] * (target - time[0])
+                } else if target >= time[n - 1] {
+                    table[n - 1] + rate[n - 1] * (target - time[n - 1])
+                } else {
+                    let j = time.partition_point(|&t| t <= target) - 1;
+                    let j = j.min(n - 2);
+                    let (a, b) = (j, j + 1);
+                    hermite(
+                        time[a], table[a], rate[a], time[b], table[b], rate[b], target,
+                    )
+                };
+                assert!(
+                    (got[k] - want).abs() < 1e-9,
+                    "tau {tau}, row {k}: {} vs {want}",
+                    got[k]
+                );
+            }
+        }
     }
 
     #[test]

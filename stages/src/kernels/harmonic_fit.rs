@@ -220,6 +220,7 @@ pub struct HarmonicScratch {
 
 impl HarmonicScratch {
     /// Starts a block: `(c1, s1) = e^{i phi}` and `(cr, ci) = e^{i 0 phi}`.
+    #[inline(always)]
     fn start(&mut self, phi: &[f64]) {
         let n = phi.len();
         for v in [&mut self.c1, &mut self.s1, &mut self.cr, &mut self.ci] {
@@ -233,6 +234,7 @@ impl HarmonicScratch {
 
     /// Brings the phasors to `e^{i (j - 1) phi}` by steps when `j` is near, or straight to
     /// `e^{i j phi}` by a fresh evaluation; returns whether one step is still due.
+    #[inline(always)]
     fn approach(&mut self, phi: &[f64], j: usize) -> bool {
         debug_assert!(j > self.order);
         if j - self.order > MAX_STEPS {

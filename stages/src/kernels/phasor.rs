@@ -70,11 +70,15 @@ pub fn unit_phasors(phi: &[f64], cos: &mut [f64], sin: &mut [f64]) {
         *c = (cr * even - sr * odd) * sign;
         *s = (sr * even + cr * odd) * sign;
     }
-    // Angles too large for the exact reduction (NaN and infinities are NaN already).
+    // Angles too large for the exact reduction (NaN and infinities are NaN already); the
+    // scan for them is a branch-free fold.
     let limit = QUARTERS_LIMIT / FRAC_2_PI;
-    for ((&p, c), s) in phi.iter().zip(cos.iter_mut()).zip(sin.iter_mut()) {
-        if p.abs() >= limit && p.is_finite() {
-            (*s, *c) = p.sin_cos();
+    let large = |p: f64| p.abs() >= limit && p.is_finite();
+    if phi.iter().fold(false, |any, &p| any | large(p)) {
+        for ((&p, c), s) in phi.iter().zip(cos.iter_mut()).zip(sin.iter_mut()) {
+            if large(p) {
+                (*s, *c) = p.sin_cos();
+            }
         }
     }
 }

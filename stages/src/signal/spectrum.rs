@@ -18,7 +18,7 @@ use crate::kernels::spectrum::{
     AmplitudeSpectrum, HarmonicSpectrum, concatenated_harmonics, median, resample_revolution,
 };
 use crate::signal::revolution::{REVOLUTION, THETA};
-use crate::signal::revolution_rows::{RevolutionRows, revolution_rows};
+use crate::signal::revolution_rows::{RevolutionRows, RevolutionSpan, revolution_rows};
 
 /// How a harmonic is judged present.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
@@ -204,19 +204,31 @@ impl Stage for Spectrum {
         let p = &self.params;
         let fs = sample_rate(input.schema()).expect("checked");
         let time = input.f64_values(&p.time)?;
-        let theta = input.f64_values(THETA)?;
         let rows = revolution_rows(input, REVOLUTION)?;
         let window = self.window(&rows, &time)?;
-        let mut phi = Vec::new();
-        interval_centred(&theta, &time, 1.0 / fs, &mut phi);
         let revs = &rows.revolutions[window.clone()];
         let f0 = revs.len() as f64 / revs.iter().map(|r| r.duration(&time)).sum::<f64>();
+        // Only the analysed revolutions' rows are read, with the row before them, whose angle
+        // the first row's interval centre needs as on the whole record.
+        let first = revs[0].start_row.saturating_sub(1);
+        let span = first..revs[revs.len() - 1].end_row;
+        let theta = input.f64_range(THETA, span.clone())?;
+        let mut phi = Vec::new();
+        interval_centred(&theta, &time[span.clone()], 1.0 / fs, &mut phi);
+        let local: Vec<RevolutionSpan> = revs
+            .iter()
+            .map(|r| RevolutionSpan {
+                start_row: r.start_row - first,
+                end_row: r.end_row - first,
+                ..*r
+            })
+            .collect();
         let per_channel: Vec<Result<ChannelSpectrum, StageError>> = p
             .columns
             .par_iter()
             .map(|c| {
-                let values = input.f64_values(c)?;
-                Ok(self.channel_spectrum(revs, &phi, &values))
+                let values = input.f64_range(c, span.clone())?;
+                Ok(self.channel_spectrum(&local, &phi, &values))
             })
             .collect();
         let mut out = Output::default();
@@ -290,7 +302,7 @@ impl Spectrum {
 
     fn channel_spectrum(
         &self,
-        revs: &[crate::signal::revolution_rows::RevolutionSpan],
+        revs: &[RevolutionSpan],
         phi: &[f64],
         values: &[f64],
     ) -> ChannelSpectrum {
