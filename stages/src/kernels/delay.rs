@@ -149,6 +149,27 @@ pub struct DelayFit {
     pub fit: RobustFit,
 }
 
+impl DelayFit {
+    /// Sandwich standard error of `kappa`.
+    pub fn kappa_std(&self) -> f64 {
+        self.fit.std_err(KAPPA)
+    }
+
+    /// Sandwich standard error of `b`, deg/s.
+    pub fn bias_std_deg_s(&self) -> f64 {
+        self.fit.std_err(BIAS)
+    }
+
+    /// The correlation of the `kappa` and `b` estimates (sandwich covariance): near -1 at
+    /// constant rate, where `theta - theta_0` and `t - t_0` are nearly proportional and only
+    /// `kappa * rate + b` is determined.
+    pub fn kappa_bias_correlation(&self) -> f64 {
+        let p = self.fit.coef.len();
+        let cov = self.fit.cov[KAPPA * p + BIAS];
+        cov / (self.kappa_std() * self.bias_std_deg_s())
+    }
+}
+
 /// Options of the delay fit's robust least squares, tuned to the residuals of angle
 /// comparisons: blocks of 0.1 s and Bartlett lags over 10 s (see the `sync` coverage study).
 pub fn delay_fit_options(sample_rate_hz: f64) -> RobustOptions {

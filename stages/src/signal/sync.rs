@@ -136,7 +136,7 @@ pub fn factory() -> TypedFactory<SyncParams> {
         optional_inputs: 0,
         outputs: vec![
             PortDoc::new("main", "the input unchanged plus `table_angle` (Float64, deg): unwrapped and compensated, theta_T(t + delay) by interpolation"),
-            PortDoc::new("delay", "one row: `delay_s, delay_std_s` (s; null when not estimated), `observable`, `applied_delay_s` (s), `source` (estimated | fixed | fallback | none), `residual_rms` (arcsec), `rate_change_deg_s, rate_noise_deg_s` (deg/s), `delay_std_iid_s` (s, the iid standard error, too small for these residuals: a diagnostic), `kappa_ppm`, `bias_deg_h` (of a global fit with the delay fixed; at constant rate they are nearly collinear, only `kappa * rate + bias` is well determined), `rows, gaps, downweighted`"),
+            PortDoc::new("delay", "one row: `delay_s, delay_std_s` (s; null when not estimated), `observable`, `applied_delay_s` (s), `source` (estimated | fixed | fallback | none), `residual_rms` (arcsec), `rate_change_deg_s, rate_noise_deg_s` (deg/s), `delay_std_iid_s` (s, the iid standard error, too small for these residuals: a diagnostic), `kappa_ppm`, `bias_deg_h` (of a global fit with the delay fixed) with their standard errors `kappa_std_ppm`, `bias_std_deg_h` and `kappa_bias_correlation` (at constant rate they are nearly collinear, the correlation near -1: only `kappa * rate + bias` is well determined), `rows, gaps, downweighted`"),
             PortDoc::new("difference", "for a plot, about 10 Hz: `time` (s), `before`, `after` (arcsec): the angle difference gyro - table with the fitted scale and bias terms and the mean removed, before and after compensation"),
         ],
         example: "[stages.sync]\ntype = \"sync\"\ninputs = [\"rate\"]\nparams = { columns = [\"gyro_x\", \"gyro_y\", \"gyro_z\"], angle = \"inner_angle\" }\n".into(),
@@ -275,6 +275,9 @@ fn delay_schema() -> SchemaRef {
         nullable("delay_std_iid_s", DataType::Float64, Some("s")),
         field("kappa_ppm", DataType::Float64, Some("ppm")),
         field("bias_deg_h", DataType::Float64, Some("deg/h")),
+        field("kappa_std_ppm", DataType::Float64, Some("ppm")),
+        field("bias_std_deg_h", DataType::Float64, Some("deg/h")),
+        field("kappa_bias_correlation", DataType::Float64, None),
         Field::new("rows", DataType::UInt64, false),
         Field::new("gaps", DataType::UInt64, false),
         Field::new("downweighted", DataType::UInt64, false),
@@ -653,6 +656,9 @@ impl Stage for SyncStage {
             }])),
             f64_array(vec![fit.kappa * 1e6]),
             f64_array(vec![fit.bias_deg_s * 3600.0]),
+            f64_array(vec![fit.kappa_std() * 1e6]),
+            f64_array(vec![fit.bias_std_deg_s() * 3600.0]),
+            f64_array(vec![fit.kappa_bias_correlation()]),
             Arc::new(UInt64Array::from(vec![n as u64])),
             Arc::new(UInt64Array::from(vec![gaps as u64])),
             Arc::new(UInt64Array::from(vec![fit.fit.downweighted as u64])),
@@ -779,6 +785,26 @@ mod tests {
         assert!((tau - truth.delay_s).abs() < 1e-5, "tau {tau}");
         assert!(se > 0.0 && se < 1e-5, "se {se}");
         assert!(warnings.is_empty(), "{warnings:?}");
+        // After a short spin-up the table turns at constant rate: kappa and the bias are told
+        // apart only by the first seconds, and their estimates are almost fully anticorrelated.
+        let (ks, bs) = (
+            value(delay, "kappa_std_ppm").unwrap(),
+            value(delay, "bias_std_deg_h").unwrap(),
+        );
+        let corr = value(delay, "kappa_bias_correlation").unwrap();
+        assert!(
+            ks > 0.0 && bs > 0.0 && ks.is_finite() && bs.is_finite(),
+            "{ks} {bs}"
+        );
+        assert!((-1.0..-0.9).contains(&corr), "correlation {corr}");
+        // The combination kappa * rate + bias is known far better than either term: its
+        // standard error, from the covariance, is a small fraction of the bias's.
+        let rate_deg_h = 60.0 * 3600.0;
+        let combined =
+            ((ks * 1e-6 * rate_deg_h).powi(2) + bs * bs + 2.0 * corr * ks * 1e-6 * rate_deg_h * bs)
+                .max(0.0)
+                .sqrt();
+        assert!(combined < 0.5 * bs, "combined {combined} vs bias {bs}");
         // The compensated angle is the true (undelayed) table angle to the encoder resolution.
         let main = &out[0];
         assert_eq!(main.num_rows(), rec.num_rows());
