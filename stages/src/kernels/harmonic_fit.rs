@@ -694,21 +694,25 @@ mod tests {
         }
     }
 
-    #[test]
-    fn subtract_matches_direct_evaluation() {
-        let (phi, cols) = data(1500, 3);
-        let ks = [2, 3, 12];
+    /// Subtracts harmonics `ks` from seeded data and checks every row against direct cos/sin.
+    fn subtract_against_direct_evaluation(n: usize, seed: u64, ks: &[u32]) {
+        let (phi, cols) = data(n, seed);
         let coeffs = [9.0, 0.1, -0.2, 0.3, 0.05, -0.01, 0.02];
         let mut y = cols[0].clone();
-        subtract(&phi, &mut y, &ks, &coeffs, &mut HarmonicScratch::default());
+        subtract(&phi, &mut y, ks, &coeffs, &mut HarmonicScratch::default());
         for (i, p) in phi.iter().enumerate() {
             let mut fit = 0.0;
             for (j, &k) in ks.iter().enumerate() {
                 let k = f64::from(k);
                 fit += coeffs[1 + 2 * j] * (k * p).cos() + coeffs[2 + 2 * j] * (k * p).sin();
             }
-            assert!((y[i] - (cols[0][i] - fit)).abs() < 1e-10);
+            assert!((y[i] - (cols[0][i] - fit)).abs() < 1e-10, "{ks:?} row {i}");
         }
+    }
+
+    #[test]
+    fn subtract_matches_direct_evaluation() {
+        subtract_against_direct_evaluation(1500, 3, &[2, 3, 12]);
     }
 
     #[test]
@@ -755,19 +759,8 @@ mod tests {
 
     #[test]
     fn subtracting_a_sparse_set_matches_direct_evaluation() {
-        let (phi, cols) = data(2100, 5);
-        let ks = [3, 40, 41];
-        let coeffs = [9.0, 0.1, -0.2, 0.3, 0.05, -0.01, 0.02];
-        let mut y = cols[0].clone();
-        subtract(&phi, &mut y, &ks, &coeffs, &mut HarmonicScratch::default());
-        for (i, p) in phi.iter().enumerate() {
-            let mut fit = 0.0;
-            for (j, &k) in ks.iter().enumerate() {
-                let k = f64::from(k);
-                fit += coeffs[1 + 2 * j] * (k * p).cos() + coeffs[2 + 2 * j] * (k * p).sin();
-            }
-            assert!((y[i] - (cols[0][i] - fit)).abs() < 1e-10);
-        }
+        // 40 is reached by a fresh evaluation, 41 by a step.
+        subtract_against_direct_evaluation(2100, 5, &[3, 40, 41]);
     }
 
     #[test]
