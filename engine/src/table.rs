@@ -154,20 +154,8 @@ impl Table {
     /// One numeric column as contiguous `f64` values (integers and f32 are converted).
     pub fn f64_values(&self, name: &str) -> Result<Vec<f64>, StageError> {
         let mut out = Vec::with_capacity(self.num_rows());
-        for chunk in self
-            .column_chunks(name)
-            .ok_or_else(|| StageError::Internal(format!("column `{name}` missing at run time")))?
-        {
-            if let Some(a) = chunk.as_any().downcast_ref::<Float64Array>() {
-                out.extend_from_slice(a.values());
-            } else {
-                let c = cast(&chunk, &DataType::Float64)?;
-                let a = c
-                    .as_any()
-                    .downcast_ref::<Float64Array>()
-                    .ok_or_else(|| StageError::Internal("cast to Float64 failed".into()))?;
-                out.extend_from_slice(a.values());
-            }
+        for chunk in self.f64_chunks(name)? {
+            out.extend_from_slice(chunk.values());
         }
         Ok(out)
     }
