@@ -87,6 +87,53 @@ impl Trend {
         }
         sum
     }
+
+    /// [`Trend::eval`] at every time of `times` into `out`, the same to the bit. Four rows go
+    /// through the recurrence side by side: each row's recurrence is a chain of dependent
+    /// multiplications, and interleaving independent rows lets them overlap (and vectorise),
+    /// where one row at a time waits on each step.
+    ///
+    /// # Panics
+    /// If the slices differ in length.
+    pub fn eval_many(&self, times: &[f64], out: &mut [f64]) {
+        const LANES: usize = 4;
+        assert_eq!(times.len(), out.len());
+        let c = &self.coefficients;
+        let order = c.len() - 1;
+        let ratios: Vec<(f64, f64)> = (1..order)
+            .map(|j| {
+                RECURRENCE
+                    .get(j)
+                    .copied()
+                    .unwrap_or_else(|| legendre_ratios(j))
+            })
+            .collect();
+        let mut t_chunks = times.chunks_exact(LANES);
+        let mut o_chunks = out.chunks_exact_mut(LANES);
+        for (t, o) in (&mut t_chunks).zip(&mut o_chunks) {
+            let s: [f64; LANES] =
+                std::array::from_fn(|l| scaled_time(t[l], self.t_min, self.t_max));
+            let mut sum = [c[0]; LANES];
+            if order >= 1 {
+                for l in 0..LANES {
+                    sum[l] += c[1] * s[l];
+                }
+            }
+            let (mut p_prev, mut p) = ([1.0; LANES], s);
+            for (j, &(a, b)) in ratios.iter().enumerate() {
+                for l in 0..LANES {
+                    let next = a * s[l] * p[l] - b * p_prev[l];
+                    sum[l] += c[j + 2] * next;
+                    p_prev[l] = p[l];
+                    p[l] = next;
+                }
+            }
+            o.copy_from_slice(&sum);
+        }
+        for (t, o) in t_chunks.remainder().iter().zip(o_chunks.into_remainder()) {
+            *o = self.eval(*t);
+        }
+    }
 }
 
 /// Least-squares Legendre polynomial of `order` through `(times, values)`, scaled on
@@ -142,6 +189,31 @@ mod tests {
     use rand_chacha::ChaCha8Rng;
 
     use super::*;
+
+    #[test]
+    fn evaluating_many_times_is_evaluating_each() {
+        let mut rng = ChaCha8Rng::seed_from_u64(8);
+        for order in [0, 1, 2, 5, 13] {
+            let coefficients: Vec<f64> = (0..=order).map(|_| rng.random::<f64>() - 0.5).collect();
+            let trend = Trend {
+                coefficients,
+                t_min: 3.0,
+                t_max: 1803.0,
+            };
+            let times: Vec<f64> = (0..1003)
+                .map(|_| 3.0 + 1800.0 * rng.random::<f64>())
+                .collect();
+            let mut out = vec![0.0; times.len()];
+            trend.eval_many(&times, &mut out);
+            for (t, o) in times.iter().zip(&out) {
+                assert_eq!(
+                    o.to_bits(),
+                    trend.eval(*t).to_bits(),
+                    "order {order}, t {t}"
+                );
+            }
+        }
+    }
 
     #[test]
     fn legendre_matches_closed_forms() {

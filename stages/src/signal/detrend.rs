@@ -404,11 +404,12 @@ impl Stage for Detrend {
                 let means: Vec<f64> = block_rows.iter().map(|b| block_mean(&v, b)).collect();
                 let trend = fit_trend(&block_time, &means, self.params.order, t_min, t_max)
                     .map_err(|e| StageError::data(format!("column `{c}`: {e}")))?;
-                let residual: Vec<f64> = time
-                    .iter()
-                    .zip(&v)
-                    .map(|(&t, &x)| x - trend.eval(t))
-                    .collect();
+                let mut fitted = vec![0.0; time.len()];
+                trend.eval_many(&time, &mut fitted);
+                let mut residual = v;
+                for (x, f) in residual.iter_mut().zip(&fitted) {
+                    *x -= f;
+                }
                 let idx = input.schema().index_of(c)?;
                 Ok((c.clone(), trend, means, idx, Float64Array::from(residual)))
             })
