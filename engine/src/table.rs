@@ -93,9 +93,7 @@ impl Table {
 
     /// One column as a single array (concatenated only when it has several chunks).
     pub fn column(&self, name: &str) -> Result<ArrayRef, StageError> {
-        let chunks = self
-            .column_chunks(name)
-            .ok_or_else(|| StageError::Internal(format!("column `{name}` missing at run time")))?;
+        let chunks = self.chunks_of(name)?;
         match chunks.len() {
             0 => Ok(arrow::array::new_empty_array(
                 self.schema.field_with_name(name)?.data_type(),
@@ -111,25 +109,14 @@ impl Table {
     /// One numeric column as its `f64` chunks, without copying a `Float64` column (integers and
     /// f32 are converted), for loops that need not see the column in one piece.
     pub fn f64_chunks(&self, name: &str) -> Result<Vec<Float64Array>, StageError> {
-        self.column_chunks(name)
-            .ok_or_else(|| StageError::Internal(format!("column `{name}` missing at run time")))?
+        self.chunks_of(name)?
             .into_iter()
-            .map(|chunk| {
-                let c = if chunk.data_type() == &DataType::Float64 {
-                    chunk
-                } else {
-                    cast(&chunk, &DataType::Float64)?
-                };
-                c.as_any()
-                    .downcast_ref::<Float64Array>()
-                    .cloned()
-                    .ok_or_else(|| StageError::Internal("cast to Float64 failed".into()))
-            })
+            .map(chunk_as_f64)
             .collect()
     }
 
     /// Rows `rows` of one numeric column as contiguous `f64` values (integers and f32 are
-    /// converted), copying only those rows.
+    /// converted), copying (and converting) only the chunks that hold those rows.
     ///
     /// # Panics
     /// If the range is not within the table's rows.
@@ -141,14 +128,21 @@ impl Table {
         assert!(rows.start <= rows.end && rows.end <= self.num_rows());
         let mut out = Vec::with_capacity(rows.len());
         let mut offset = 0;
-        for chunk in self.f64_chunks(name)? {
+        for chunk in self.chunks_of(name)? {
             let (s, e) = (rows.start.max(offset), rows.end.min(offset + chunk.len()));
-            if s < e {
-                out.extend_from_slice(&chunk.values()[s - offset..e - offset]);
-            }
             offset += chunk.len();
+            if s < e {
+                let start = offset - chunk.len();
+                out.extend_from_slice(&chunk_as_f64(chunk)?.values()[s - start..e - start]);
+            }
         }
         Ok(out)
+    }
+
+    /// [`Table::column_chunks`], with a missing column as an error.
+    fn chunks_of(&self, name: &str) -> Result<Vec<ArrayRef>, StageError> {
+        self.column_chunks(name)
+            .ok_or_else(|| StageError::Internal(format!("column `{name}` missing at run time")))
     }
 
     /// One numeric column as contiguous `f64` values (integers and f32 are converted).
@@ -169,6 +163,19 @@ impl Table {
     pub fn to_batch(&self) -> Result<RecordBatch, ArrowError> {
         arrow::compute::concat_batches(&self.schema, &self.batches)
     }
+}
+
+/// One chunk as `f64` values: a `Float64` chunk as it is, any other numeric one converted.
+fn chunk_as_f64(chunk: ArrayRef) -> Result<Float64Array, StageError> {
+    let c = if chunk.data_type() == &DataType::Float64 {
+        chunk
+    } else {
+        cast(&chunk, &DataType::Float64)?
+    };
+    c.as_any()
+        .downcast_ref::<Float64Array>()
+        .cloned()
+        .ok_or_else(|| StageError::Internal("cast to Float64 failed".into()))
 }
 
 /// A column of `f64` values as an Arrow array.
