@@ -14,8 +14,7 @@ use sagnac_engine::{
 use serde::Deserialize;
 
 use crate::columns::numeric_columns;
-use crate::kernels::block_mean::{block_layout, block_means};
-use crate::kernels::rounding;
+use crate::kernels::block_mean::{GridError, block_layout, block_means_chunked, grid_index};
 
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -158,37 +157,27 @@ impl Stage for Average {
             .map_err(|e| StageError::Internal(e.to_string()))?
             .outputs
             .remove(0);
-        let time = input.f64_values(&self.params.time)?;
-        let Some(&t0) = time.first() else {
+        let time_chunks = input.f64_chunks(&self.params.time)?;
+        let time: Vec<&[f64]> = time_chunks.iter().map(|a| a.values().as_ref()).collect();
+        let Some(&t0) = time.iter().find_map(|c| c.first()) else {
             return Err(StageError::data("the input has no rows"));
         };
         // Sample index on the nominal grid; a row more than a quarter sample off the grid
         // means the time column is not regular, which block means cannot honour.
-        let mut index = Vec::with_capacity(time.len());
-        let mut prev: Option<u64> = None;
-        for (row, &t) in time.iter().enumerate() {
-            let x = (t - t0) * l.fs;
-            let k = rounding::nearest(x);
-            if !x.is_finite() || (x - k).abs() > 0.25 || k < 0.0 {
-                return Err(StageError::data(format!(
-                    "row {row} (time {t} s) is off the {} Hz sample grid",
-                    l.fs
-                )));
-            }
-            let k = k as u64;
-            if prev.is_some_and(|p| k <= p) {
-                return Err(StageError::data(format!(
-                    "time does not increase at row {row} (time {t} s)"
-                )));
-            }
-            prev = Some(k);
-            index.push(k);
-        }
+        let index = grid_index(&time, t0, l.fs).map_err(|e| match e {
+            GridError::OffGrid { row, time } => StageError::data(format!(
+                "row {row} (time {time} s) is off the {} Hz sample grid",
+                l.fs
+            )),
+            GridError::NotIncreasing { row, time } => StageError::data(format!(
+                "time does not increase at row {row} (time {time} s)"
+            )),
+        })?;
         let blocks = block_layout(&index, l.block_len);
         if blocks.ranges.is_empty() {
             return Err(StageError::data(format!(
                 "{} rows are less than one {} s block",
-                time.len(),
+                index.len(),
                 self.params.period_s
             )));
         }
@@ -219,9 +208,10 @@ impl Stage for Average {
             .columns
             .par_iter()
             .map(|c| {
-                let v = input.f64_values(c)?;
+                let chunks = input.f64_chunks(c)?;
+                let slices: Vec<&[f64]> = chunks.iter().map(|a| a.values().as_ref()).collect();
                 let mut out = Vec::new();
-                block_means(&v, &blocks, &mut out);
+                block_means_chunked(&slices, &blocks, &mut out);
                 Ok(f64_array(out))
             })
             .collect();
@@ -233,5 +223,101 @@ impl Stage for Average {
             &columns,
             ctx.batch_rows,
         )?])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::collections::HashMap;
+    use std::sync::Arc;
+
+    use arrow::datatypes::Schema;
+
+    use super::*;
+    use crate::signal::test_stage::run_stage;
+
+    /// `time, g` at `fs` Hz in batches of `batch_rows`.
+    fn table(time: &[f64], g: &[f64], fs: f64, batch_rows: usize) -> Table {
+        let schema = Arc::new(Schema::new_with_metadata(
+            vec![
+                field("time", DataType::Float64, Some("s")),
+                field("g", DataType::Float64, Some("deg/h")),
+            ],
+            HashMap::from([(SAMPLE_RATE_KEY.to_owned(), fs.to_string())]),
+        ));
+        let cols = [f64_array(time.to_vec()), f64_array(g.to_vec())];
+        Table::from_columns(schema, &cols, batch_rows).unwrap()
+    }
+
+    fn column(t: &Table, name: &str) -> Vec<f64> {
+        t.f64_values(name).unwrap()
+    }
+
+    #[test]
+    fn block_means_with_lost_rows_and_batches_that_cut_blocks_match_a_plain_loop() {
+        let fs = 10.0;
+        // Samples 0..1000 on the grid, with rows 13, 14 and 500 lost and 5 % timing jitter.
+        let samples: Vec<u32> = (0..1000).filter(|&i| ![13, 14, 500].contains(&i)).collect();
+        let time: Vec<f64> = samples
+            .iter()
+            .map(|&i| 2.0 + (f64::from(i) + 0.05 * (f64::from(i) * 0.9).sin()) / fs)
+            .collect();
+        let g: Vec<f64> = samples
+            .iter()
+            .map(|&i| 100.0 + (f64::from(i) * 0.37).cos())
+            .collect();
+        // Oracle: block of sample i is i / 30 (3 s at 10 Hz); 33 complete blocks.
+        let mut want = vec![Vec::new(); 33];
+        for (&i, &v) in samples.iter().zip(&g) {
+            if let Some(b) = want.get_mut((i / 30) as usize) {
+                b.push(v);
+            }
+        }
+        for batch_rows in [7, 30, 4096] {
+            let (out, warnings) = run_stage(
+                &factory(),
+                "period_s = 3.0",
+                &[table(&time, &g, fs, batch_rows)],
+            )
+            .unwrap();
+            let means = column(&out[0], "g");
+            assert_eq!(means.len(), 33);
+            for (k, (m, members)) in means.iter().zip(&want).enumerate() {
+                let oracle = members.iter().sum::<f64>() / members.len() as f64;
+                assert!(
+                    (m - oracle).abs() <= 1e-12 * oracle.abs(),
+                    "{k}: {m} {oracle}"
+                );
+            }
+            let times = column(&out[0], "time");
+            assert_eq!(times[0], 2.0 + 29.0 / fs);
+            assert_eq!(
+                warnings,
+                vec![
+                    "s: dropped 10 rows after the last complete 3 s block",
+                    "s: 2 blocks are short of samples (rows lost in the input); their means use the rows present",
+                ]
+            );
+        }
+    }
+
+    #[test]
+    fn a_row_off_the_grid_or_out_of_order_is_named() {
+        let fs = 10.0;
+        let mut time: Vec<f64> = (0..100).map(|i| f64::from(i) / fs).collect();
+        let g = vec![1.0; time.len()];
+        time[41] += 0.4 / fs;
+        let err = run_stage(&factory(), "period_s = 1.0", &[table(&time, &g, fs, 16)]).unwrap_err();
+        assert!(
+            err.contains("row 41 (time 4.14 s) is off the 10 Hz sample grid"),
+            "{err}"
+        );
+        time[41] = time[40];
+        time[60] = f64::NAN;
+        let err = run_stage(&factory(), "period_s = 1.0", &[table(&time, &g, fs, 16)]).unwrap_err();
+        assert!(err.contains("time does not increase at row 41"), "{err}");
+        let none = table(&[], &[], fs, 16);
+        let err = run_stage(&factory(), "period_s = 1.0", &[none]).unwrap_err();
+        assert!(err.contains("no rows"), "{err}");
     }
 }
