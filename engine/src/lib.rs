@@ -5,6 +5,7 @@
 //! stage against its input schemas before any data is read, runs the graph on one rayon pool
 //! and writes the results. Stages live in other crates and register through [`Registry`].
 
+pub mod column;
 pub mod config;
 pub mod diagnostic;
 pub mod error;

@@ -10,6 +10,7 @@ use arrow::compute::{cast, concat};
 use arrow::datatypes::{DataType, SchemaRef};
 use arrow::error::ArrowError;
 
+use crate::column::F64Column;
 use crate::error::StageError;
 
 #[derive(Debug, Clone)]
@@ -145,6 +146,12 @@ impl Table {
             .ok_or_else(|| StageError::Internal(format!("column `{name}` missing at run time")))
     }
 
+    /// One numeric column as one `f64` slice: borrowed when its chunks are consecutive pieces
+    /// of one `Float64` buffer (as stages build their new columns), joined otherwise.
+    pub fn f64_column(&self, name: &str) -> Result<F64Column, StageError> {
+        Ok(F64Column::new(self.f64_chunks(name)?))
+    }
+
     /// One numeric column as contiguous `f64` values (integers and f32 are converted).
     pub fn f64_values(&self, name: &str) -> Result<Vec<f64>, StageError> {
         let mut out = Vec::with_capacity(self.num_rows());
@@ -230,5 +237,12 @@ mod tests {
             a.to_data().buffers()[0].as_ptr()
         );
         assert_eq!(t.column("a").unwrap().len(), 10);
+        // Read whole, the sliced column is the original buffer; the converted one a copy.
+        let whole = t.f64_column("a").unwrap();
+        assert!(whole.is_borrowed());
+        assert_eq!(whole.as_ptr(), a.to_data().buffers()[0].as_ptr().cast());
+        let converted = t.f64_column("b").unwrap();
+        assert!(!converted.is_borrowed());
+        assert_eq!(&*converted, t.f64_values("b").unwrap().as_slice());
     }
 }

@@ -12,7 +12,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use arrow::array::{Array, ArrayRef, AsArray, RecordBatch};
-use arrow::compute::cast;
+use arrow::compute::{cast, concat};
 use arrow::csv::reader::Format as CsvFormat;
 use arrow::datatypes::{DataType, Field, Float32Type, Float64Type, Schema, SchemaRef};
 use parquet::arrow::ProjectionMask;
@@ -786,6 +786,19 @@ impl Stage for ReadStage {
         let time = TimeIndex::new(&chunks[src.time], src.kind);
         self.check_time(&src, &time, ctx)?;
         self.check_values(&schema, &decode, &chunks, &time)?;
+        drop(time);
+        // Every later stage reads the time column whole: one buffer, sliced along the batches,
+        // lets each of them borrow it (`Table::f64_column`) instead of joining a copy.
+        if chunks[src.time].len() > 1 {
+            let refs: Vec<&dyn Array> = chunks[src.time].iter().map(AsRef::as_ref).collect();
+            let joined = concat(&refs)?;
+            let mut offset = 0;
+            for chunk in &mut chunks[src.time] {
+                let len = chunk.len();
+                *chunk = joined.slice(offset, len);
+                offset += len;
+            }
+        }
 
         // Only the decoded columns go out: the engine lets a stage omit planned columns that
         // no consumer demanded, so nothing is allocated for them.

@@ -32,25 +32,46 @@ pub const RATE_HALF_WINDOW_S: f64 = 0.1;
 /// the rate at the window's midpoint instead. deg/s when the angle is in deg.
 pub fn central_rate(time: &[f64], angle: &[f64], half_rows: usize, out: &mut Vec<f64>) {
     let n = angle.len();
-    out.clear();
-    out.reserve(n);
     let h = half_rows.max(1);
-    for k in 0..n {
+    out.clear();
+    out.resize(n, 0.0);
+    // Rows whose window is whole take the branch-free formula, in parallel stretches; the
+    // few rows near the ends, the truncated one.
+    let (lo_end, hi_start) = (h.min(n), n.saturating_sub(h).max(h.min(n)));
+    out[lo_end..hi_start]
+        .par_chunks_mut(RATE_STRETCH)
+        .enumerate()
+        .for_each(|(c, part)| {
+            let k0 = lo_end + c * RATE_STRETCH;
+            for (j, r) in part.iter_mut().enumerate() {
+                let k = k0 + j;
+                *r = parabola_slope(time, angle, k - h, k, k + h);
+            }
+        });
+    for k in (0..lo_end).chain(hi_start..n) {
         let lo = k.saturating_sub(h);
-        let hi = (k + h).min(n.saturating_sub(1));
-        let (h1, h2) = (time[k] - time[lo], time[hi] - time[k]);
-        let r = if lo == k && hi == k {
+        let hi = (k + h).min(n - 1);
+        out[k] = if lo == k && hi == k {
             0.0
         } else if lo == k {
-            (angle[hi] - angle[k]) / h2
+            (angle[hi] - angle[k]) / (time[hi] - time[k])
         } else if hi == k {
-            (angle[k] - angle[lo]) / h1
+            (angle[k] - angle[lo]) / (time[k] - time[lo])
         } else {
-            (-angle[lo] * h2 * h2 + angle[k] * (h2 * h2 - h1 * h1) + angle[hi] * h1 * h1)
-                / (h1 * h2 * (h1 + h2))
+            parabola_slope(time, angle, lo, k, hi)
         };
-        out.push(r);
     }
+}
+
+/// Rows per parallel task of [`central_rate`].
+const RATE_STRETCH: usize = 1 << 16;
+
+/// Slope at `time[k]` of the parabola through the angles at rows `lo < k < hi`.
+#[inline]
+fn parabola_slope(time: &[f64], angle: &[f64], lo: usize, k: usize, hi: usize) -> f64 {
+    let (h1, h2) = (time[k] - time[lo], time[hi] - time[k]);
+    (-angle[lo] * h2 * h2 + angle[k] * (h2 * h2 - h1 * h1) + angle[hi] * h1 * h1)
+        / (h1 * h2 * (h1 + h2))
 }
 
 /// The angle difference `d_k` (deg; `d_0 = 0`) from the per-row gyro angle increments about
@@ -829,6 +850,65 @@ mod tests {
         central_rate(&time, &angle, 10, &mut rate);
         for k in 10..90 {
             assert!((rate[k] - (2.0 + 10.0 * time[k])).abs() < 1e-9);
+        }
+    }
+
+    #[test]
+    fn central_rate_is_the_row_by_row_definition_in_every_stretch_and_at_the_ends() {
+        // The definition, one row at a time: the slope of the parabola through the rows
+        // `half` before and after (truncated at the ends), one-sided at the first and last row.
+        let naive = |time: &[f64], angle: &[f64], h: usize| -> Vec<f64> {
+            let n = angle.len();
+            (0..n)
+                .map(|k| {
+                    let (lo, hi) = (k.saturating_sub(h), (k + h).min(n.saturating_sub(1)));
+                    let (h1, h2) = (time[k] - time[lo], time[hi] - time[k]);
+                    if lo == k && hi == k {
+                        0.0
+                    } else if lo == k {
+                        (angle[hi] - angle[k]) / h2
+                    } else if hi == k {
+                        (angle[k] - angle[lo]) / h1
+                    } else {
+                        (-angle[lo] * h2 * h2
+                            + angle[k] * (h2 * h2 - h1 * h1)
+                            + angle[hi] * h1 * h1)
+                            / (h1 * h2 * (h1 + h2))
+                    }
+                })
+                .collect()
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(12);
+        for (n, h) in [
+            (0, 1),
+            (1, 1),
+            (2, 1),
+            (3, 1),
+            (5, 3),
+            (6, 3),
+            (7, 3),
+            (140_001, 20),
+            (70_000, 1),
+        ] {
+            // Irregular times (lost rows) and a wandering angle.
+            let mut t = 0.0;
+            let time: Vec<f64> = (0..n)
+                .map(|_| {
+                    t += if rng.random::<f64>() < 0.01 {
+                        0.01
+                    } else {
+                        0.005
+                    };
+                    t
+                })
+                .collect();
+            let angle: Vec<f64> = time
+                .iter()
+                .map(|&t| 60.0 * t + (3.0 * t).sin() + 1e-3 * rng.random::<f64>())
+                .collect();
+            let mut fast = vec![f64::NAN; 3];
+            central_rate(&time, &angle, h, &mut fast);
+            assert_eq!(fast, naive(&time, &angle, h), "{n} {h}");
         }
     }
 

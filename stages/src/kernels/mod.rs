@@ -12,5 +12,6 @@ pub mod polynomial_trend;
 pub mod revolution;
 pub mod robust_ls;
 pub mod rounding;
+pub mod scan;
 pub mod simulate;
 pub mod spectrum;

@@ -333,7 +333,7 @@ impl Stage for Detrend {
         let l = self
             .layout(input.schema())
             .map_err(|e| StageError::Internal(e.to_string()))?;
-        let time = input.f64_values(&self.params.time)?;
+        let time = input.f64_column(&self.params.time)?;
         let (Some(&t_min), Some(&t_max)) = (time.first(), time.last()) else {
             return Err(StageError::data("the input has no rows"));
         };

@@ -314,8 +314,8 @@ impl Stage for HarmonicFit {
             .map_err(|e| StageError::Internal(e.to_string()))?;
         let input = &inputs[0];
         let fs = sample_rate(input.schema()).expect("checked");
-        let time = input.f64_values(&self.params.time)?;
-        let theta = input.f64_values(THETA)?;
+        let time = input.f64_column(&self.params.time)?;
+        let theta = input.f64_column(THETA)?;
         let mut phi = Vec::new();
         interval_centred(&theta, &time, 1.0 / fs, &mut phi);
         drop(theta);

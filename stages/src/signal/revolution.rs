@@ -15,6 +15,7 @@ use crate::columns::unit_in;
 use crate::kernels::angle::{unwrap, wrap_tau};
 use crate::kernels::revolution::{Revolution, RevolutionCut, cut_revolutions};
 use crate::kernels::rounding;
+use crate::kernels::scan::first_non_finite;
 use crate::units::{Kind, Unit};
 
 /// What happens to rows that are in no complete revolution.
@@ -183,10 +184,13 @@ impl Stage for RevolutionStage {
         let unit = self
             .check(input.schema())
             .map_err(|e| StageError::Internal(e.to_string()))?;
-        let time = input.f64_values(&self.params.time)?;
-        let raw = input.f64_values(&self.params.angle)?;
-        let radians: Vec<f64> = raw.iter().map(|a| a * unit.si).collect();
-        if let Some(i) = radians.iter().position(|a| !a.is_finite()) {
+        let time = input.f64_column(&self.params.time)?;
+        let radians: Vec<f64> = input
+            .f64_column(&self.params.angle)?
+            .iter()
+            .map(|a| a * unit.si)
+            .collect();
+        if let Some(i) = first_non_finite(&radians) {
             return Err(StageError::data(format!(
                 "`{}` is not finite at row {i}",
                 self.params.angle
@@ -266,6 +270,14 @@ impl RevolutionStage {
             Incomplete::Keep => vec![(0, n)],
         };
         let ranges = merge_adjacent(&ranges);
+        // The wrapped angle of every kept row in one buffer, sliced along the output batches,
+        // so that later stages read it whole without a copy.
+        let kept: Vec<f64> = ranges
+            .iter()
+            .flat_map(|&(s, e)| theta[s..e].iter().map(|&a| wrap_tau(a)))
+            .collect();
+        let kept = Float64Array::from(kept);
+        let mut kept_offset = 0;
         let mut batches = Vec::new();
         let mut offset = 0;
         for batch in input.batches() {
@@ -287,9 +299,8 @@ impl RevolutionStage {
                         UInt32Array::from(revs.to_vec())
                     };
                     columns.push(Arc::new(revs));
-                    columns.push(Arc::new(Float64Array::from_iter_values(
-                        theta[start..end].iter().map(|&a| wrap_tau(a)),
-                    )));
+                    columns.push(Arc::new(kept.slice(kept_offset, end - start)));
+                    kept_offset += end - start;
                     batches.push(RecordBatch::try_new(schema.clone(), columns)?);
                 }
             }

@@ -14,6 +14,7 @@
 //! `(Delta theta_1 + Delta theta_2 + Delta theta_3) / sqrt(3)`. Earth rate about that axis,
 //! `w_ie (-cos L sin beta + sin L cos beta)` (`C_b^n = R_x(beta) R_z(theta)`), is removed.
 
+use std::borrow::Cow;
 use std::sync::Arc;
 
 use arrow::array::{ArrayRef, BooleanArray, Float64Array, RecordBatch, StringArray, UInt64Array};
@@ -33,6 +34,7 @@ use crate::kernels::delay::{
     RATE_HALF_WINDOW_S, angle_difference, central_rate, compensate, delay_fit_options,
     delay_regressor, estimate_delay, fixed_delay, rate_change_rms, rate_noise,
 };
+use crate::kernels::scan::{first_non_finite, first_not_increasing};
 use crate::kernels::simulate::{DEG, EARTH_RATE_RAD_S};
 use crate::units::{Kind, Unit, factor};
 
@@ -453,28 +455,41 @@ impl Stage for SyncStage {
             .resolve(input.schema())
             .map_err(|e| StageError::Internal(e.to_string()))?;
         let p = &self.params;
-        let mut time = input.f64_values(&p.time)?;
-        scale_in_place(&mut time, r.time_to_s);
+        let time_column = input.f64_column(&p.time)?;
+        let load_time = || -> Result<Cow<'_, [f64]>, StageError> {
+            // Seconds already (the usual case): borrowed, not copied.
+            let time = if r.time_to_s == 1.0 {
+                Cow::Borrowed(&*time_column)
+            } else {
+                let mut v = time_column.to_vec();
+                scale_in_place(&mut v, r.time_to_s);
+                Cow::Owned(v)
+            };
+            if let Some(k) = first_not_increasing(&time) {
+                return Err(StageError::data(format!(
+                    "time does not increase at row {k} (time {} s)",
+                    time[k]
+                )));
+            }
+            Ok(time)
+        };
+        let load_angle = || -> Result<Vec<f64>, StageError> {
+            let mut wrapped = input.f64_values(&p.angle)?;
+            scale_in_place(&mut wrapped, r.angle_to_deg);
+            if let Some(k) = first_non_finite(&wrapped) {
+                return Err(StageError::data(format!(
+                    "column `{}` is not finite at row {k}",
+                    p.angle
+                )));
+            }
+            Ok(wrapped)
+        };
+        let (time, wrapped) = rayon::join(load_time, load_angle);
+        let (time, wrapped) = (time?, wrapped?);
         let n = time.len();
         if n < 10 {
             return Err(StageError::data(format!(
                 "{n} rows are too few to estimate a delay"
-            )));
-        }
-        if let Some(k) =
-            (1..n).find(|&k| time[k].partial_cmp(&time[k - 1]) != Some(std::cmp::Ordering::Greater))
-        {
-            return Err(StageError::data(format!(
-                "time does not increase at row {k} (time {} s)",
-                time[k]
-            )));
-        }
-        let mut wrapped = input.f64_values(&p.angle)?;
-        scale_in_place(&mut wrapped, r.angle_to_deg);
-        if let Some(k) = wrapped.iter().position(|a| !a.is_finite()) {
-            return Err(StageError::data(format!(
-                "column `{}` is not finite at row {k}",
-                p.angle
             )));
         }
         let dt = 1.0 / r.fs;
@@ -506,16 +521,14 @@ impl Stage for SyncStage {
                 let mut offset = 0;
                 for chunk in input.f64_chunks(c)? {
                     let v = chunk.values();
-                    let mut finite = true;
-                    for (s, &x) in inc[offset..offset + v.len()].iter_mut().zip(v.iter()) {
-                        finite &= x.is_finite();
-                        *s += w * x;
-                    }
-                    if !finite {
-                        let k = offset + v.iter().position(|x| !x.is_finite()).expect("one");
+                    if let Some(k) = first_non_finite(v) {
+                        let k = offset + k;
                         return Err(StageError::data(format!(
                             "column `{c}` is not finite at row {k}"
                         )));
+                    }
+                    for (s, &x) in inc[offset..offset + v.len()].iter_mut().zip(v.iter()) {
+                        *s += w * x;
                     }
                     offset += v.len();
                 }
