@@ -18,6 +18,19 @@ pub fn unwrap(time: &[f64], angle: &[f64], period: f64, out: &mut Vec<f64>) {
     if n == 0 {
         return;
     }
+    if has_no_turns(time, angle, period) {
+        // Every turn of `unwrap_by_turns` would be zero: the same values, in one pass.
+        out.reserve(n);
+        out.push(angle[0]);
+        out.extend(angle[1..].iter().map(|a| a + 0.0));
+    } else {
+        unwrap_by_turns(time, angle, period, out);
+    }
+}
+
+/// [`unwrap`] by deciding the turns of every row (`out` is cleared, `angle` not empty).
+fn unwrap_by_turns(time: &[f64], angle: &[f64], period: f64, out: &mut Vec<f64>) {
+    let n = angle.len();
     let per_period = 1.0 / period;
     // The decision for row k needs only the reported steps and the previous decision
     // (predicted - candidate = previous unwrapped step * time ratio - reported step). It is
@@ -56,6 +69,39 @@ pub fn unwrap(time: &[f64], angle: &[f64], period: f64, out: &mut Vec<f64>) {
         previous_turns = turns;
         out[k] = angle[k] + offset;
     }
+}
+
+/// True when every decision of [`unwrap`] is certainly "no turn": each step and its
+/// prediction from the previous one are under half a period apart with a margin far above
+/// rounding (angles already unwrapped, as `sync` hands them on). Checked in stretches with a
+/// branch-free fold, so wrapped input is refused within its first turn.
+#[allow(clippy::needless_bitwise_bool)] // `&` keeps the fold free of branches
+fn has_no_turns(time: &[f64], angle: &[f64], period: f64) -> bool {
+    const STRETCH: usize = 4096;
+    let n = angle.len();
+    let limit = 0.45 * period;
+    // `>=` would let a NaN step through.
+    if n >= 2 && (angle[0] - angle[1]).abs().partial_cmp(&limit) != Some(std::cmp::Ordering::Less) {
+        return false;
+    }
+    let mut k0 = 2;
+    while k0 < n {
+        let k1 = (k0 + STRETCH).min(n);
+        let calm = (k0..k1).fold(true, |ok, k| {
+            let (previous, reported) = (angle[k - 1] - angle[k - 2], angle[k] - angle[k - 1]);
+            let (dt, dt_previous) = (time[k] - time[k - 1], time[k - 1] - time[k - 2]);
+            // |previous dt / dt_previous - reported| < limit, without the division; NaN and
+            // non-increasing times fail it.
+            ok & (previous.abs() < limit)
+                & (reported.abs() < limit)
+                & ((previous * dt - reported * dt_previous).abs() < limit * dt_previous)
+        });
+        if !calm {
+            return false;
+        }
+        k0 = k1;
+    }
+    true
 }
 
 /// The table angle (rad) at the middle of each sample interval.
@@ -109,6 +155,40 @@ mod tests {
     /// Regular sample times, 5 ms apart.
     fn steps(n: usize) -> Vec<f64> {
         (1..=n).map(|k| k as f64 * 0.005).collect()
+    }
+
+    #[test]
+    fn the_shortcut_for_unwrapped_input_gives_the_bits_of_the_turn_by_turn_path() {
+        use rand::{RngExt, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
+        for case in 0..40 {
+            // Unwrapped angles with steps up to `max_step` deg and lost rows; the larger
+            // steps come near the shortcut's limit (0.45 period) or beyond it.
+            let max_step = [0.3, 10.0, 150.0, 170.0, 200.0][case % 5];
+            let n = 1 + case * 97;
+            let (mut t, mut a) = (0.0, -1e5 * rng.random::<f64>());
+            let (mut time, mut angle) = (Vec::new(), Vec::new());
+            for _ in 0..n {
+                let lost = if rng.random::<f64>() < 0.02 { 3.0 } else { 1.0 };
+                t += 0.005 * lost;
+                a += max_step * (2.0 * rng.random::<f64>() - 1.0);
+                time.push(t);
+                angle.push(a);
+            }
+            let (mut fast, mut slow) = (Vec::new(), Vec::new());
+            unwrap(&time, &angle, 360.0, &mut fast);
+            unwrap_by_turns(&time, &angle, 360.0, &mut slow);
+            let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&fast), bits(&slow), "case {case}");
+            if max_step <= 10.0 {
+                assert!(has_no_turns(&time, &angle, 360.0), "case {case}");
+            }
+        }
+        // Wrapped input is refused by the shortcut within the first turn.
+        let time = steps(10_000);
+        let wrapped: Vec<f64> = time.iter().map(|t| (60.0 * t) % 360.0).collect();
+        assert!(!has_no_turns(&time, &wrapped, 360.0));
+        assert!(!has_no_turns(&time[..1300], &wrapped[..1300], 360.0));
     }
 
     #[test]

@@ -589,18 +589,7 @@ fn estimate_delay_on(
     let reach = (2 * h).div_ceil(opts.block_rows.max(1));
     opts.lags = opts.lags.max(reach);
     let p = if h == 0 { 4 } else { 3 };
-    let row = |x_f: &[f64], k: usize, out: &mut [f64]| {
-        if h == 0 {
-            out[0] = 1.0;
-            out[1] = theta[k];
-            out[2] = t[k];
-            out[3] = x_f[k];
-        } else {
-            out[0] = theta_f[k];
-            out[1] = t_f[k];
-            out[2] = x_f[k];
-        }
-    };
+
     // The fit's rows: all of them unfiltered, the informative ones after the high-pass, and
     // the runs they form widened by the filter's reach (plus the interpolation's neighbour),
     // so that every window the fit's rows need lies whole in a span.
@@ -610,6 +599,25 @@ fn estimate_delay_on(
         let rows = informative_rows(&[&x_f, &theta_f, &t_f], h);
         let spans = widened_runs(&rows, h + 2, n);
         (rows, spans)
+    };
+    // The fit reads the filtered theta and t only on its rows: keep those, free the rest
+    // (the allocator reuses the buffers for the arrays below).
+    let theta_rows: Vec<f64> = rows.iter().map(|&k| theta_f[k]).collect();
+    let t_rows: Vec<f64> = rows.iter().map(|&k| t_f[k]).collect();
+    drop((theta_f, t_f));
+    // Row `i` of the fit (record row `rows[i]`).
+    let row = |x_f: &[f64], i: usize, out: &mut [f64]| {
+        let k = rows[i];
+        if h == 0 {
+            out[0] = 1.0;
+            out[1] = theta[k];
+            out[2] = t[k];
+            out[3] = x_f[k];
+        } else {
+            out[0] = theta_rows[i];
+            out[1] = t_rows[i];
+            out[2] = x_f[k];
+        }
     };
     // The filtered d on the spans only: a row's window is whole in its span, so the values
     // are those of the whole record's filter (to rounding).
@@ -627,7 +635,7 @@ fn estimate_delay_on(
             y.push(part[k - a]);
         }
     }
-    let mut fit = robust_fit(&y, p, |i, o| row(&x_f, rows[i], o), &opts)?;
+    let mut fit = robust_fit(&y, p, |i, o| row(&x_f, i, o), &opts)?;
     // The refits need the filtered secant only on the fit's rows: compute it on the spans.
     let (mut xs, mut xs_f) = (Vec::new(), Vec::new());
     for _ in 0..2 {
@@ -649,13 +657,7 @@ fn estimate_delay_on(
             }
         }
         // The regressor changes by a fraction of a percent: start from the last weights.
-        fit = robust_fit_from(
-            &y,
-            p,
-            |i, o| row(&x_f, rows[i], o),
-            &opts,
-            Some(&fit.weights),
-        )?;
+        fit = robust_fit_from(&y, p, |i, o| row(&x_f, i, o), &opts, Some(&fit.weights))?;
     }
     let tau = fit.coef[p - 1];
     // Influence of each raw row on tau, for the frozen-quantisation term.
@@ -664,13 +666,14 @@ fn estimate_delay_on(
     let mut influence_f = vec![0.0; n];
     let mut residuals = vec![f64::NAN; n];
     for (i, &k) in rows.iter().enumerate() {
-        row(&x_f, k, &mut xk);
+        row(&x_f, i, &mut xk);
         influence_f[k] = fit.weights[i] * xk.iter().zip(b).map(|(u, v)| u * v).sum::<f64>();
         residuals[k] = fit.residuals[i];
     }
     // Back through the filter. The filtered influence is zero off the fit's rows, so its
     // transpose is zero farther than `h` from them: the spans (widened by more than `h`, and
     // whole windows inside) give exactly the full-record transpose.
+    drop(x_f);
     let influence = if h == 0 {
         influence_f
     } else {
@@ -680,11 +683,13 @@ fn estimate_delay_on(
             highpass_transpose(&influence_f[a..b], h, &mut part);
             full[a..b].copy_from_slice(&part);
         }
+        drop(influence_f);
         full
     };
     let block = (1.0 / dt).round() as usize;
     let (extra, sigma_q) =
         frozen_quantisation_variance(table, &residuals, &influence, quantum_deg, block);
+    drop((residuals, influence));
     let se = fit.std_err(p - 1);
     let mut global = fixed_delay(time, d, table, local_rate, dt, tau, &opts)?;
     global.delay_std_s = Some((se * se + extra).sqrt());

@@ -136,6 +136,83 @@ impl Trend {
     }
 }
 
+/// `out[c][k] = values[c][k] - trends[c].eval(times[k])` for every column `c`, the same to
+/// the bit. Trends of one span and order share their Legendre values at each time, so the
+/// recurrence runs once per row for all columns (four rows side by side, as in
+/// [`Trend::eval_many`]); trends that differ in span or order are evaluated one by one.
+///
+/// # Panics
+/// If the numbers of trends, inputs and outputs differ, or any slice differs in length from
+/// `times`.
+pub fn subtract_trends(
+    trends: &[&Trend],
+    times: &[f64],
+    values: &[&[f64]],
+    out: &mut [&mut [f64]],
+) {
+    const LANES: usize = 4;
+    assert!(trends.len() == values.len() && trends.len() == out.len());
+    assert!(values.iter().all(|v| v.len() == times.len()));
+    assert!(out.iter().all(|v| v.len() == times.len()));
+    let Some(first) = trends.first() else {
+        return;
+    };
+    let shared = trends.iter().all(|t| {
+        t.t_min.to_bits() == first.t_min.to_bits()
+            && t.t_max.to_bits() == first.t_max.to_bits()
+            && t.coefficients.len() == first.coefficients.len()
+    });
+    if !shared {
+        for ((t, v), o) in trends.iter().zip(values).zip(out.iter_mut()) {
+            t.eval_many(times, o);
+            for (o, v) in o.iter_mut().zip(v.iter()) {
+                *o = v - *o;
+            }
+        }
+        return;
+    }
+    let order = first.coefficients.len() - 1;
+    let ratios: Vec<(f64, f64)> = (1..order)
+        .map(|j| {
+            RECURRENCE
+                .get(j)
+                .copied()
+                .unwrap_or_else(|| legendre_ratios(j))
+        })
+        .collect();
+    let full = times.len() / LANES * LANES;
+    let mut basis = vec![[0.0; LANES]; order + 1];
+    for k0 in (0..full).step_by(LANES) {
+        let s: [f64; LANES] =
+            std::array::from_fn(|l| scaled_time(times[k0 + l], first.t_min, first.t_max));
+        basis[0] = [1.0; LANES];
+        if order >= 1 {
+            basis[1] = s;
+        }
+        for (j, &(a, b)) in ratios.iter().enumerate() {
+            basis[j + 2] = std::array::from_fn(|l| a * s[l] * basis[j + 1][l] - b * basis[j][l]);
+        }
+        for ((t, v), o) in trends.iter().zip(values).zip(out.iter_mut()) {
+            let c = &t.coefficients;
+            // The sum in `eval`'s order: c0, then c1 s, then each higher term.
+            let mut sum = [c[0]; LANES];
+            for (j, p) in basis.iter().enumerate().skip(1) {
+                for l in 0..LANES {
+                    sum[l] += c[j] * p[l];
+                }
+            }
+            for l in 0..LANES {
+                o[k0 + l] = v[k0 + l] - sum[l];
+            }
+        }
+    }
+    for k in full..times.len() {
+        for ((t, v), o) in trends.iter().zip(values).zip(out.iter_mut()) {
+            o[k] = v[k] - t.eval(times[k]);
+        }
+    }
+}
+
 /// Least-squares Legendre polynomial of `order` through `(times, values)`, scaled on
 /// `[t_min, t_max]` (the caller's span, e.g. the whole record, so that evaluating at every
 /// sample never extrapolates). At least `order + 2` points are required, so the fit has one
@@ -211,6 +288,46 @@ mod tests {
                     trend.eval(*t).to_bits(),
                     "order {order}, t {t}"
                 );
+            }
+        }
+    }
+
+    #[test]
+    fn subtracting_several_trends_is_subtracting_each_evaluated_alone() {
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let mut trend = |order: usize, t_max: f64| Trend {
+            coefficients: (0..=order).map(|_| rng.random::<f64>() - 0.5).collect(),
+            t_min: 3.0,
+            t_max,
+        };
+        // One span and order (the shared basis), and mixed spans or orders (one by one).
+        let sets: Vec<Vec<Trend>> = vec![
+            vec![trend(5, 1803.0), trend(5, 1803.0), trend(5, 1803.0)],
+            vec![trend(0, 1803.0), trend(0, 1803.0)],
+            vec![trend(1, 1803.0)],
+            vec![trend(13, 1803.0), trend(13, 1803.0)],
+            vec![trend(5, 1803.0), trend(4, 1803.0)],
+            vec![trend(5, 1803.0), trend(5, 1700.0)],
+            vec![],
+        ];
+        for (i, set) in sets.iter().enumerate() {
+            for n in [0, 1, 3, 4, 1003] {
+                let times: Vec<f64> = (0..n).map(|_| 3.0 + 1800.0 * rng.random::<f64>()).collect();
+                let values: Vec<Vec<f64>> = set
+                    .iter()
+                    .map(|_| (0..n).map(|_| 100.0 * rng.random::<f64>()).collect())
+                    .collect();
+                let mut outs: Vec<Vec<f64>> = set.iter().map(|_| vec![f64::NAN; n]).collect();
+                let refs: Vec<&Trend> = set.iter().collect();
+                let inputs: Vec<&[f64]> = values.iter().map(Vec::as_slice).collect();
+                let mut slots: Vec<&mut [f64]> = outs.iter_mut().map(Vec::as_mut_slice).collect();
+                subtract_trends(&refs, &times, &inputs, &mut slots);
+                for ((t, v), o) in set.iter().zip(&values).zip(&outs) {
+                    for k in 0..n {
+                        let want = v[k] - t.eval(times[k]);
+                        assert_eq!(o[k].to_bits(), want.to_bits(), "set {i}, n {n}, row {k}");
+                    }
+                }
             }
         }
     }

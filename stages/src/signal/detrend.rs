@@ -8,6 +8,7 @@ use std::sync::Arc;
 
 use arrow::array::{Array, ArrayRef, Float64Array, RecordBatch, StringArray, UInt32Array};
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use sagnac_engine::column::F64Column;
 use sagnac_engine::schema::{NUMERIC, field, require_column, sample_rate, unit_of, with_unit};
 use sagnac_engine::table::f64_array;
 use sagnac_engine::{
@@ -18,8 +19,9 @@ use serde::Deserialize;
 
 use crate::columns::numeric_columns;
 use crate::kernels::block_mean::block_layout;
-use crate::kernels::polynomial_trend::{Trend, fit_trend};
+use crate::kernels::polynomial_trend::{Trend, fit_trend, subtract_trends};
 use crate::kernels::rounding;
+use crate::kernels::scan::{first_non_finite, first_not_increasing};
 
 /// Name of the revolution-index column the `revolution` stage adds.
 pub const REVOLUTION_COLUMN: &str = "revolution";
@@ -337,9 +339,7 @@ impl Stage for Detrend {
         let (Some(&t_min), Some(&t_max)) = (time.first(), time.last()) else {
             return Err(StageError::data("the input has no rows"));
         };
-        if let Some(k) = (1..time.len())
-            .find(|&k| time[k].partial_cmp(&time[k - 1]) != Some(std::cmp::Ordering::Greater))
-        {
+        if let Some(k) = first_not_increasing(&time) {
             return Err(StageError::data(format!(
                 "time does not increase at row {k} (time {} s)",
                 time[k]
@@ -390,13 +390,13 @@ impl Stage for Detrend {
         // nominal block centre when rows were lost); for a linear trend the two agree exactly.
         let block_time: Vec<f64> = block_rows.iter().map(|b| block_mean(&time, b)).collect();
 
-        // Columns are independent: one task each.
-        let per_column: Vec<Result<DetrendedColumn, StageError>> = l
+        // The fits: columns are independent, one task each.
+        let fitted: Vec<Result<FittedColumn, StageError>> = l
             .columns
             .par_iter()
             .map(|c| {
-                let v = input.f64_values(c)?;
-                if let Some(k) = v.iter().position(|x| !x.is_finite()) {
+                let v = input.f64_column(c)?;
+                if let Some(k) = first_non_finite(&v) {
                     return Err(StageError::data(format!(
                         "column `{c}` is not finite at row {k}"
                     )));
@@ -404,22 +404,42 @@ impl Stage for Detrend {
                 let means: Vec<f64> = block_rows.iter().map(|b| block_mean(&v, b)).collect();
                 let trend = fit_trend(&block_time, &means, self.params.order, t_min, t_max)
                     .map_err(|e| StageError::data(format!("column `{c}`: {e}")))?;
-                let mut fitted = vec![0.0; time.len()];
-                trend.eval_many(&time, &mut fitted);
-                let mut residual = v;
-                for (x, f) in residual.iter_mut().zip(&fitted) {
-                    *x -= f;
-                }
-                let idx = input.schema().index_of(c)?;
-                Ok((c.clone(), trend, means, idx, Float64Array::from(residual)))
+                Ok((c.clone(), trend, means, v))
             })
             .collect();
         let mut trends: Vec<(String, Trend, Vec<f64>)> = Vec::new();
-        let mut new_cols: Vec<(usize, Float64Array)> = Vec::new();
-        for r in per_column {
-            let (c, trend, means, idx, residual) = r?;
-            new_cols.push((idx, residual));
+        let mut values = Vec::new();
+        for r in fitted {
+            let (c, trend, means, v) = r?;
+            values.push(v);
             trends.push((c, trend, means));
+        }
+        // The residuals of every column at once, in parallel stretches of rows: the columns
+        // share the Legendre values of each time.
+        let n = time.len();
+        let mut residuals: Vec<Vec<f64>> = values.iter().map(|_| vec![0.0; n]).collect();
+        {
+            let refs: Vec<&Trend> = trends.iter().map(|(_, t, _)| t).collect();
+            let mut pieces: Vec<Vec<&mut [f64]>> = (0..n.div_ceil(RESIDUAL_STRETCH))
+                .map(|_| Vec::new())
+                .collect();
+            for r in &mut residuals {
+                for (piece, chunk) in pieces.iter_mut().zip(r.chunks_mut(RESIDUAL_STRETCH)) {
+                    piece.push(chunk);
+                }
+            }
+            pieces
+                .into_par_iter()
+                .enumerate()
+                .for_each(|(i, mut piece)| {
+                    let rows = i * RESIDUAL_STRETCH..((i + 1) * RESIDUAL_STRETCH).min(n);
+                    let inputs: Vec<&[f64]> = values.iter().map(|v| &v[rows.clone()]).collect();
+                    subtract_trends(&refs, &time[rows], &inputs, &mut piece);
+                });
+        }
+        let mut new_cols: Vec<(usize, Float64Array)> = Vec::new();
+        for ((c, _, _), r) in trends.iter().zip(residuals) {
+            new_cols.push((input.schema().index_of(c)?, Float64Array::from(r)));
         }
 
         let residual_schema = Self::residual_schema(input.schema(), &l.columns);
@@ -479,7 +499,11 @@ impl Stage for Detrend {
 }
 
 /// One detrended column: name, trend, block means, column index, residual.
-type DetrendedColumn = (String, Trend, Vec<f64>, usize, Float64Array);
+/// Rows per parallel task of the trend subtraction.
+const RESIDUAL_STRETCH: usize = 1 << 16;
+
+/// A column's name, fitted trend, block means and values.
+type FittedColumn = (String, Trend, Vec<f64>, F64Column);
 
 #[cfg(test)]
 mod tests {

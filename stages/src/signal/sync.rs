@@ -20,6 +20,7 @@ use std::sync::Arc;
 use arrow::array::{ArrayRef, BooleanArray, Float64Array, RecordBatch, StringArray, UInt64Array};
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use nalgebra::Matrix3;
+use rayon::prelude::*;
 use sagnac_engine::schema::{field, require_column, sample_rate};
 use sagnac_engine::table::f64_array;
 use sagnac_engine::{
@@ -514,39 +515,68 @@ impl Stage for SyncStage {
         let half_rows = (RATE_HALF_WINDOW_S * r.fs).round().max(1.0) as usize;
         // The gyro side and the table side are independent until they are compared.
         let gyro_angle = || -> Result<Vec<f64>, StageError> {
-            let mut inc = vec![0.0; n];
-            for (i, c) in p.columns.iter().enumerate() {
-                let w = self.weights[i] * r.gyro_to_deg_s[i] * dt;
-                // Chunk by chunk from the table: the columns are not copied whole.
-                let mut offset = 0;
-                for chunk in input.f64_chunks(c)? {
-                    let v = chunk.values();
-                    if let Some(k) = first_non_finite(v) {
-                        let k = offset + k;
-                        return Err(StageError::data(format!(
-                            "column `{c}` is not finite at row {k}"
-                        )));
-                    }
-                    for (s, &x) in inc[offset..offset + v.len()].iter_mut().zip(v.iter()) {
-                        *s += w * x;
-                    }
-                    offset += v.len();
-                }
-            }
-            if let Some((wn, wu)) = earth {
-                // The outer angle is locked for most records: the Earth term changes only with it.
-                let along = |beta_deg: f64| {
+            // Chunk by chunk from the table (the columns are not copied whole), the chunks in
+            // parallel; each row sums the columns in their order, as one pass per column would.
+            let columns: Vec<Vec<Float64Array>> = p
+                .columns
+                .iter()
+                .map(|c| input.f64_chunks(c))
+                .collect::<Result<_, _>>()?;
+            let w: Vec<f64> = (0..p.columns.len())
+                .map(|i| self.weights[i] * r.gyro_to_deg_s[i] * dt)
+                .collect();
+            // The outer angle is locked for most records: the Earth term changes only with it.
+            let along = |beta_deg: f64| {
+                earth.map_or(0.0, |(wn, wu)| {
                     let beta = beta_deg * DEG;
                     (-wn * beta.sin() + wu * beta.cos()) * dt
-                };
-                let (mut last, mut term) = (beta_const, along(beta_const));
-                for (k, s) in inc.iter_mut().enumerate() {
-                    let beta = outer.as_ref().map_or(beta_const, |o| o[k]);
-                    if beta.to_bits() != last.to_bits() {
-                        (last, term) = (beta, along(beta));
+                })
+            };
+            let constant_term = along(beta_const);
+            let mut inc = vec![0.0; n];
+            let mut pieces = Vec::with_capacity(columns[0].len());
+            let (mut rest, mut offset) = (inc.as_mut_slice(), 0);
+            for chunk in &columns[0] {
+                let (piece, tail) = rest.split_at_mut(chunk.len());
+                pieces.push((offset, piece));
+                offset += chunk.len();
+                rest = tail;
+            }
+            // The first non-finite value, by column and then row, as a column-by-column pass
+            // would find it.
+            let bad: Option<(usize, usize)> = pieces
+                .into_par_iter()
+                .enumerate()
+                .filter_map(|(b, (offset, piece))| {
+                    let mut first_bad = None;
+                    for (i, col) in columns.iter().enumerate() {
+                        let v = col[b].values();
+                        if let Some(k) = first_non_finite(v) {
+                            first_bad = Some((i, offset + k));
+                            break;
+                        }
+                        for (s, &x) in piece.iter_mut().zip(v.iter()) {
+                            *s += w[i] * x;
+                        }
                     }
-                    *s -= term;
-                }
+                    if first_bad.is_none() && earth.is_some() {
+                        let (mut last, mut term) = (beta_const, constant_term);
+                        for (j, s) in piece.iter_mut().enumerate() {
+                            let beta = outer.as_ref().map_or(beta_const, |o| o[offset + j]);
+                            if beta.to_bits() != last.to_bits() {
+                                (last, term) = (beta, along(beta));
+                            }
+                            *s -= term;
+                        }
+                    }
+                    first_bad
+                })
+                .min();
+            if let Some((i, k)) = bad {
+                return Err(StageError::data(format!(
+                    "column `{}` is not finite at row {k}",
+                    p.columns[i]
+                )));
             }
             Ok(inc)
         };
@@ -563,6 +593,9 @@ impl Stage for SyncStage {
             (table, rate, local_rate)
         };
         let (inc, (table, rate, local_rate)) = rayon::join(gyro_angle, table_angle);
+        // Freed buffers are reused by the allocator: dropping what is done with keeps the
+        // stage from mapping (and zeroing) fresh memory for its later 29 MB vectors.
+        drop(wrapped);
         let inc = inc?;
         let mut d = Vec::new();
         let gaps = angle_difference(&time, &inc, &table, &local_rate, dt, &mut d);
@@ -581,6 +614,7 @@ impl Stage for SyncStage {
             || rate_change_rms(&time, &table, &regressor),
             || rate_noise(&rate, half_rows),
         );
+        drop(rate);
         let rate_change = rate_change.map_err(fit_err)?;
         let observable = rate_change >= p.min_rate_change_deg_s.max(10.0 * noise);
         let opts = delay_fit_options(r.fs);
@@ -631,13 +665,15 @@ impl Stage for SyncStage {
         if estimated && !fit.fit.converged {
             ctx.warn("the robust delay fit did not converge in its iteration limit");
         }
+        drop(regressor);
         let applied = fit.delay_s;
         let mut compensated = Vec::new();
         compensate(&time, &table, &local_rate, applied, &mut compensated);
 
         // Main: the input columns untouched plus the new one, sliced along the input batches.
         let main_schema = self.main_schema(input.schema());
-        let new_col = Float64Array::from(compensated.clone());
+        let new_col = Float64Array::from(compensated);
+        let compensated: &[f64] = new_col.values();
         let mut start = 0;
         let mut batches = Vec::with_capacity(input.batches().len());
         for b in input.batches() {
@@ -680,7 +716,7 @@ impl Stage for SyncStage {
 
         // Before / after: d with the fitted linear terms and the mean removed.
         let mut d_after = Vec::new();
-        angle_difference(&time, &inc, &compensated, &local_rate, dt, &mut d_after);
+        angle_difference(&time, &inc, compensated, &local_rate, dt, &mut d_after);
         let linear =
             |k: usize| fit.kappa * (table[k] - table[0]) + fit.bias_deg_s * (time[k] - time[0]);
         // The mean over every row, the values only on the plotted ones.
