@@ -3,6 +3,8 @@
 
 use std::f64::consts::TAU;
 
+use rayon::prelude::*;
+
 use super::rounding;
 
 /// Unwraps angles reported modulo `period` (e.g. 360 deg, or 2 pi rad), sampled at `time`.
@@ -113,21 +115,37 @@ fn has_no_turns(time: &[f64], angle: &[f64], period: f64) -> bool {
 /// longer gap (rows cut out upstream) the following row is used instead. Steps are taken
 /// modulo 2 pi, so `theta` may be wrapped.
 pub fn interval_centred(theta: &[f64], time: &[f64], dt: f64, out: &mut Vec<f64>) {
+    // Each row needs only its neighbours: stretches of rows run in parallel.
+    let n = theta.len();
     out.clear();
-    out.reserve(theta.len());
+    out.resize(n, 0.0);
+    out.par_chunks_mut(CENTRE_STRETCH)
+        .enumerate()
+        .for_each(|(c, part)| {
+            let k0 = c * CENTRE_STRETCH;
+            for (j, o) in part.iter_mut().enumerate() {
+                *o = interval_centre(theta, time, dt, k0 + j);
+            }
+        });
+}
+
+/// Rows per parallel task of [`interval_centred`].
+const CENTRE_STRETCH: usize = 1 << 16;
+
+/// [`interval_centred`] of row `i`.
+#[inline]
+fn interval_centre(theta: &[f64], time: &[f64], dt: f64, i: usize) -> f64 {
     let n = theta.len();
     let rate = |a: usize, b: usize| -> Option<f64> {
         let span = time[b] - time[a];
         (span > 0.0 && span <= 2.5 * dt).then(|| wrapped_step(theta[b] - theta[a]) / span)
     };
-    for (i, &th) in theta.iter().enumerate() {
-        let r = (i > 0)
-            .then(|| rate(i - 1, i))
-            .flatten()
-            .or_else(|| (i + 1 < n).then(|| rate(i, i + 1)).flatten())
-            .unwrap_or(0.0);
-        out.push(th - r * dt / 2.0);
-    }
+    let r = (i > 0)
+        .then(|| rate(i - 1, i))
+        .flatten()
+        .or_else(|| (i + 1 < n).then(|| rate(i, i + 1)).flatten())
+        .unwrap_or(0.0);
+    theta[i] - r * dt / 2.0
 }
 
 /// An angle step (rad) reduced to `(-pi, pi]`.
@@ -266,6 +284,50 @@ mod tests {
         for (c, t) in out.iter().zip(time) {
             let expected = rate * (t - dt / 2.0);
             assert!(wrapped_step(c - expected).abs() < 1e-12, "{t}");
+        }
+    }
+
+    #[test]
+    fn interval_centres_in_parallel_stretches_are_those_of_one_sequential_walk() {
+        use rand::{RngExt, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(21);
+        let dt = 0.005;
+        for n in [0, 1, 2, 3, (1 << 16) - 1, (1 << 16) + 1, 200_003] {
+            // Lost rows (2 dt) and cut stretches (10 dt), a wrapped angle.
+            let mut t = 0.0;
+            let time: Vec<f64> = (0..n)
+                .map(|_| {
+                    let u = rng.random::<f64>();
+                    t += dt
+                        * if u < 0.001 {
+                            10.0
+                        } else if u < 0.01 {
+                            2.0
+                        } else {
+                            1.0
+                        };
+                    t
+                })
+                .collect();
+            let theta: Vec<f64> = time.iter().map(|&t| (1.05 * t).rem_euclid(TAU)).collect();
+            // The definition, one row after another.
+            let rate = |a: usize, b: usize| -> Option<f64> {
+                let span = time[b] - time[a];
+                (span > 0.0 && span <= 2.5 * dt).then(|| wrapped_step(theta[b] - theta[a]) / span)
+            };
+            let want: Vec<f64> = (0..n)
+                .map(|i| {
+                    let r = (i > 0)
+                        .then(|| rate(i - 1, i))
+                        .flatten()
+                        .or_else(|| (i + 1 < n).then(|| rate(i, i + 1)).flatten())
+                        .unwrap_or(0.0);
+                    theta[i] - r * dt / 2.0
+                })
+                .collect();
+            let mut out = vec![f64::NAN; 5];
+            interval_centred(&theta, &time, dt, &mut out);
+            assert_eq!(out, want, "{n}");
         }
     }
 
