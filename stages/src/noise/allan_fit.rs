@@ -5,6 +5,7 @@ use std::sync::Arc;
 
 use arrow::array::{Array, ArrayRef, AsArray, StringArray, UInt64Array};
 use arrow::datatypes::{DataType, Field, Float64Type, Schema, SchemaRef, UInt64Type};
+use rayon::prelude::*;
 use sagnac_engine::schema::{field, require_column, unit_of};
 use sagnac_engine::table::f64_array;
 use sagnac_engine::{
@@ -345,44 +346,53 @@ impl Stage for AllanFitStage {
                 names.push(c.to_owned());
             }
         }
+        // Channels are independent fits: one task each, gathered in channel order (so the
+        // first failing channel is the one reported).
+        let fits: Vec<Result<ChannelFit, StageError>> = names
+            .par_iter()
+            .map(|name| {
+                let rows: Vec<usize> = (0..channel.len())
+                    .filter(|&i| channel.value(i) == name)
+                    .collect();
+                let taus: Vec<f64> = rows.iter().map(|&i| tau.value(i)).collect();
+                let ms: Vec<usize> = rows.iter().map(|&i| m.value(i) as usize).collect();
+                let avar: Vec<f64> = rows
+                    .iter()
+                    .map(|&i| adev.value(i) * adev.value(i))
+                    .collect();
+                let first = rows[0];
+                let tau0 = tau.value(first) / m.value(first) as f64;
+                // n terms = phase points - 2m; rate samples = phase points - 1.
+                let n_samples = (n.value(first) + 2 * m.value(first)).saturating_sub(1) as usize;
+                let q_arcsec = match self.quantisation {
+                    Quantisation::Fit => None,
+                    Quantisation::Known(q) => Some(q),
+                    Quantisation::PulseWeight => Some(
+                        pulse_weight_arcsec(input.schema(), name).ok_or_else(|| {
+                            StageError::data(format!(
+                                "channel `{name}`: `quantisation = \"pulse_weight\"` needs the channel's pulse weight (schema metadata `{QUANTUM_KEY_PREFIX}{name}`, written by `scale` when it converts pulses); give Q in arcsec instead"
+                            ))
+                        })? / 12f64.sqrt(),
+                    ),
+                };
+                let mut options = self.options.clone();
+                if let Some(q) = q_arcsec {
+                    // Q = sqrt(A_-2 / 3) in arcsec for a rate in deg/h and tau in s.
+                    options.fixed[0] = Some(3.0 * q * q / (to_deg_h * to_deg_h));
+                }
+                let fit = fit_allan(&taus, &ms, &avar, n_samples, tau0, &options)
+                    .map_err(|e| StageError::data(format!("channel `{name}`: {e}")))?;
+                Ok((name.clone(), taus, avar, fit))
+            })
+            .collect();
         let mut main_rows: Vec<(String, AllanFit)> = Vec::new();
         let mut curve: Vec<(String, f64, f64, AllanFitCoeffs)> = Vec::new();
-        for name in &names {
-            let rows: Vec<usize> = (0..channel.len())
-                .filter(|&i| channel.value(i) == name)
-                .collect();
-            let taus: Vec<f64> = rows.iter().map(|&i| tau.value(i)).collect();
-            let ms: Vec<usize> = rows.iter().map(|&i| m.value(i) as usize).collect();
-            let avar: Vec<f64> = rows
-                .iter()
-                .map(|&i| adev.value(i) * adev.value(i))
-                .collect();
-            let first = rows[0];
-            let tau0 = tau.value(first) / m.value(first) as f64;
-            // n terms = phase points - 2m; rate samples = phase points - 1.
-            let n_samples = (n.value(first) + 2 * m.value(first)).saturating_sub(1) as usize;
-            let q_arcsec = match self.quantisation {
-                Quantisation::Fit => None,
-                Quantisation::Known(q) => Some(q),
-                Quantisation::PulseWeight => Some(
-                    pulse_weight_arcsec(input.schema(), name).ok_or_else(|| {
-                        StageError::data(format!(
-                            "channel `{name}`: `quantisation = \"pulse_weight\"` needs the channel's pulse weight (schema metadata `{QUANTUM_KEY_PREFIX}{name}`, written by `scale` when it converts pulses); give Q in arcsec instead"
-                        ))
-                    })? / 12f64.sqrt(),
-                ),
-            };
-            let mut options = self.options.clone();
-            if let Some(q) = q_arcsec {
-                // Q = sqrt(A_-2 / 3) in arcsec for a rate in deg/h and tau in s.
-                options.fixed[0] = Some(3.0 * q * q / (to_deg_h * to_deg_h));
-            }
-            let fit = fit_allan(&taus, &ms, &avar, n_samples, tau0, &options)
-                .map_err(|e| StageError::data(format!("channel `{name}`: {e}")))?;
+        for f in fits {
+            let (name, taus, avar, fit) = f?;
             for (k, &t) in taus.iter().enumerate() {
                 curve.push((name.clone(), t, avar[k].sqrt(), fit.coeffs));
             }
-            main_rows.push((name.clone(), fit));
+            main_rows.push((name, fit));
         }
 
         let terms: Vec<_> = main_rows
@@ -466,6 +476,9 @@ fn pulse_weight_arcsec(schema: &Schema, channel: &str) -> Option<f64> {
         .and_then(|v| v.trim().parse::<f64>().ok())
         .filter(|w| w.is_finite() && *w > 0.0)
 }
+
+/// One channel's name, taus, Allan variances and fit.
+type ChannelFit = (String, Vec<f64>, Vec<f64>, AllanFit);
 
 #[cfg(test)]
 mod tests {
