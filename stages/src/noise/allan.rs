@@ -19,6 +19,7 @@ use crate::columns::{numeric_columns, unit_in};
 use crate::kernels::allan::{
     TauGrid, averaging_factors, confidence_interval, edf_greenhall, oadev_at, phase_from_rate,
 };
+use crate::kernels::scan::first_non_finite;
 use crate::noise::allan_fit::QUANTUM_KEY_PREFIX;
 use crate::units::{Kind, Unit};
 
@@ -305,8 +306,8 @@ impl Stage for Allan {
             .columns
             .par_iter()
             .map(|c| {
-                let values = input.f64_values(c)?;
-                if let Some(row) = values.iter().position(|v| !v.is_finite()) {
+                let values = input.f64_column(c)?;
+                if let Some(row) = first_non_finite(&values) {
                     return Err(StageError::data(format!(
                         "column `{c}` has a non-finite value at row {row}"
                     )));
@@ -472,6 +473,34 @@ mod tests {
     /// `base_s` lays the octave grid out in seconds of 1-s blocks on full-rate data: the taus
     /// are those of the 1-s averages, and on white noise both estimate the same variance
     /// (the full-rate one with more start offsets, so a little more EDF).
+    #[test]
+    fn a_non_finite_value_is_named_with_its_column_and_row() {
+        let schema = Arc::new(Schema::new_with_metadata(
+            vec![
+                field("g", DataType::Float64, Some("deg/h")),
+                field("h", DataType::Float64, Some("deg/h")),
+            ],
+            HashMap::from([(SAMPLE_RATE_KEY.to_owned(), "1".to_owned())]),
+        ));
+        let good: Vec<f64> = (0..5000).map(|k| (f64::from(k) * 0.7).sin()).collect();
+        let mut bad = good.clone();
+        bad[4321] = f64::INFINITY;
+        bad[4400] = f64::NAN;
+        let table =
+            Table::from_columns(schema.clone(), &[f64_array(good), f64_array(bad)], 1000).unwrap();
+        let params =
+            sagnac_engine::StageParams::from_table("columns = [\"g\", \"h\"]".parse().unwrap());
+        let stage = factory().create(&params, &CreateCtx::default()).unwrap();
+        stage.plan(&[schema]).unwrap();
+        let sinks = CtxSinks::default();
+        let ctx = ExecCtx::new("adev", 1024, vec![None], &[], &sinks);
+        let err = stage.run(&[table], &ctx).unwrap_err().to_string();
+        assert!(
+            err.contains("column `h` has a non-finite value at row 4321"),
+            "{err}"
+        );
+    }
+
     #[test]
     fn base_s_gives_the_one_second_taus_from_every_start_offset() {
         use rand::SeedableRng;
