@@ -18,9 +18,8 @@ use sagnac_engine::{
 use serde::Deserialize;
 
 use crate::columns::numeric_columns;
-use crate::kernels::block_mean::block_layout;
+use crate::kernels::block_mean::{GridError, block_layout, grid_index};
 use crate::kernels::polynomial_trend::{Trend, fit_trend, subtract_trends};
-use crate::kernels::rounding;
 use crate::kernels::scan::{first_non_finite, first_not_increasing};
 
 /// Name of the revolution-index column the `revolution` stage adds.
@@ -348,18 +347,19 @@ impl Stage for Detrend {
 
         // Row sets of the blocks.
         let block_rows: Vec<BlockRows> = if let Some(len) = l.block_len {
-            let mut index = Vec::with_capacity(time.len());
-            for (row, &t) in time.iter().enumerate() {
-                let x = (t - t_min) * l.fs;
-                let k = rounding::nearest(x);
-                if !x.is_finite() || (x - k).abs() > 0.25 {
-                    return Err(StageError::data(format!(
-                        "row {row} (time {t} s) is off the {} Hz sample grid",
-                        l.fs
-                    )));
-                }
-                index.push(k as u64);
-            }
+            // Time increases (checked above), so a grid index that does not is a second row
+            // in one sample of the grid.
+            let index = grid_index(&[&time], t_min, l.fs).map_err(|e| match e {
+                GridError::OffGrid { row, time } => StageError::data(format!(
+                    "row {row} (time {time} s) is off the {} Hz sample grid",
+                    l.fs
+                )),
+                GridError::NotIncreasing { row, time } => StageError::data(format!(
+                    "row {row} (time {time} s) is in the same sample of the {} Hz grid as row {}",
+                    l.fs,
+                    row - 1
+                )),
+            })?;
             let layout = block_layout(&index, len);
             if layout.dropped_rows > 0 {
                 ctx.warn(format!(
@@ -540,6 +540,34 @@ mod tests {
             HashMap::from([(SAMPLE_RATE_KEY.to_owned(), fs.to_string())]),
         ));
         Table::from_columns(schema, &cols, 1000).unwrap()
+    }
+
+    #[test]
+    fn a_row_off_the_grid_or_two_rows_in_one_sample_are_named() {
+        let fs = 10.0;
+        let mut time: Vec<f64> = (1..=2000).map(|k| f64::from(k) / fs).collect();
+        let g = vec![1.0; time.len()];
+        time[700] += 0.4 / fs;
+        let err = run_stage(
+            &factory(),
+            "columns = [\"g\"]",
+            &[table(&time, &g, fs, None)],
+        )
+        .unwrap_err();
+        assert!(err.contains("row 700 (time 70.14"), "{err}");
+        assert!(err.contains("s) is off the 10 Hz sample grid"), "{err}");
+        time[700] = time[699] + 0.2 / fs;
+        let err = run_stage(
+            &factory(),
+            "columns = [\"g\"]",
+            &[table(&time, &g, fs, None)],
+        )
+        .unwrap_err();
+        assert!(err.contains("row 700 (time 70.02"), "{err}");
+        assert!(
+            err.contains("s) is in the same sample of the 10 Hz grid as row 699"),
+            "{err}"
+        );
     }
 
     #[test]
