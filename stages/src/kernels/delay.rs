@@ -21,6 +21,7 @@
 use rayon::prelude::*;
 
 use crate::kernels::robust_ls::{FitError, RobustFit, RobustOptions, robust_fit, robust_fit_from};
+use crate::kernels::stretch::split_by_stretch;
 
 /// Half width of the central difference that gives the table rate, s (methods.md 4).
 pub const RATE_HALF_WINDOW_S: f64 = 0.1;
@@ -371,13 +372,7 @@ pub fn highpass_many<const M: usize>(series: [&[f64]; M], half: usize) -> [Vec<f
     let mut outs: [Vec<f64>; M] = std::array::from_fn(|_| vec![0.0; n]);
     // The sums restart from scratch every RESET rows, so those stretches are independent and
     // run in parallel with the same results.
-    let mut pieces: Vec<Vec<&mut [f64]>> = (0..n.div_ceil(RESET)).map(|_| Vec::new()).collect();
-    for out in &mut outs {
-        for (piece, chunk) in pieces.iter_mut().zip(out.chunks_mut(RESET)) {
-            piece.push(chunk);
-        }
-    }
-    pieces
+    split_by_stretch(outs.iter_mut().map(Vec::as_mut_slice), n, RESET)
         .into_par_iter()
         .enumerate()
         .for_each(|(b, mut piece)| {

@@ -15,3 +15,4 @@ pub mod rounding;
 pub mod scan;
 pub mod simulate;
 pub mod spectrum;
+pub mod stretch;

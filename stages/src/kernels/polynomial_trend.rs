@@ -62,6 +62,18 @@ const RECURRENCE: [(f64, f64); 12] = {
     t
 };
 
+/// [`legendre_ratios`] for `j = 1 .. order - 1`, the steps from `P_1` up to `P_order`.
+fn recurrence_up_to(order: usize) -> Vec<(f64, f64)> {
+    (1..order)
+        .map(|j| {
+            RECURRENCE
+                .get(j)
+                .copied()
+                .unwrap_or_else(|| legendre_ratios(j))
+        })
+        .collect()
+}
+
 impl Trend {
     /// The trend at time `t`.
     pub fn eval(&self, t: f64) -> f64 {
@@ -100,14 +112,7 @@ impl Trend {
         assert_eq!(times.len(), out.len());
         let c = &self.coefficients;
         let order = c.len() - 1;
-        let ratios: Vec<(f64, f64)> = (1..order)
-            .map(|j| {
-                RECURRENCE
-                    .get(j)
-                    .copied()
-                    .unwrap_or_else(|| legendre_ratios(j))
-            })
-            .collect();
+        let ratios = recurrence_up_to(order);
         let mut t_chunks = times.chunks_exact(LANES);
         let mut o_chunks = out.chunks_exact_mut(LANES);
         for (t, o) in (&mut t_chunks).zip(&mut o_chunks) {
@@ -172,14 +177,7 @@ pub fn subtract_trends(
         return;
     }
     let order = first.coefficients.len() - 1;
-    let ratios: Vec<(f64, f64)> = (1..order)
-        .map(|j| {
-            RECURRENCE
-                .get(j)
-                .copied()
-                .unwrap_or_else(|| legendre_ratios(j))
-        })
-        .collect();
+    let ratios = recurrence_up_to(order);
     let full = times.len() / LANES * LANES;
     let mut basis = vec![[0.0; LANES]; order + 1];
     for k0 in (0..full).step_by(LANES) {

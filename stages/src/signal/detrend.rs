@@ -21,6 +21,7 @@ use crate::columns::numeric_columns;
 use crate::kernels::block_mean::{GridError, block_layout, grid_index};
 use crate::kernels::polynomial_trend::{Trend, fit_trend, subtract_trends};
 use crate::kernels::scan::{first_non_finite, first_not_increasing};
+use crate::kernels::stretch::split_by_stretch;
 
 /// Name of the revolution-index column the `revolution` stage adds.
 pub const REVOLUTION_COLUMN: &str = "revolution";
@@ -420,14 +421,11 @@ impl Stage for Detrend {
         let mut residuals: Vec<Vec<f64>> = values.iter().map(|_| vec![0.0; n]).collect();
         {
             let refs: Vec<&Trend> = trends.iter().map(|(_, t, _)| t).collect();
-            let mut pieces: Vec<Vec<&mut [f64]>> = (0..n.div_ceil(RESIDUAL_STRETCH))
-                .map(|_| Vec::new())
-                .collect();
-            for r in &mut residuals {
-                for (piece, chunk) in pieces.iter_mut().zip(r.chunks_mut(RESIDUAL_STRETCH)) {
-                    piece.push(chunk);
-                }
-            }
+            let pieces = split_by_stretch(
+                residuals.iter_mut().map(Vec::as_mut_slice),
+                n,
+                RESIDUAL_STRETCH,
+            );
             pieces
                 .into_par_iter()
                 .enumerate()
