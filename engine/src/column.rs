@@ -46,15 +46,6 @@ impl F64Column {
     pub fn is_borrowed(&self) -> bool {
         self.joined.is_none()
     }
-
-    /// The values as an owned vector (a copy when borrowed).
-    #[must_use]
-    pub fn into_vec(self) -> Vec<f64> {
-        match self.joined {
-            Some(v) => v,
-            None => self.to_vec(),
-        }
-    }
 }
 
 /// True when every chunk's values start where the previous chunk's end, inside one shared
@@ -109,7 +100,6 @@ mod tests {
         assert!(col.is_borrowed());
         assert_eq!(col.as_ptr(), whole.values().as_ptr());
         assert_eq!(&*col, whole.values().as_ref());
-        assert_eq!(col.into_vec(), whole.values().to_vec());
         // A slice that does not start at the buffer's start is still one run.
         let tail = F64Column::new(vec![whole.slice(3, 2), whole.slice(5, 4)]);
         assert!(tail.is_borrowed());

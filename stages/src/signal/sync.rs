@@ -20,7 +20,6 @@ use std::sync::Arc;
 use arrow::array::{ArrayRef, BooleanArray, Float64Array, RecordBatch, StringArray, UInt64Array};
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use nalgebra::Matrix3;
-use rayon::prelude::*;
 use sagnac_engine::schema::{field, require_column, sample_rate};
 use sagnac_engine::table::f64_array;
 use sagnac_engine::{
@@ -515,68 +514,39 @@ impl Stage for SyncStage {
         let half_rows = (RATE_HALF_WINDOW_S * r.fs).round().max(1.0) as usize;
         // The gyro side and the table side are independent until they are compared.
         let gyro_angle = || -> Result<Vec<f64>, StageError> {
-            // Chunk by chunk from the table (the columns are not copied whole), the chunks in
-            // parallel; each row sums the columns in their order, as one pass per column would.
-            let columns: Vec<Vec<Float64Array>> = p
-                .columns
-                .iter()
-                .map(|c| input.f64_chunks(c))
-                .collect::<Result<_, _>>()?;
-            let w: Vec<f64> = (0..p.columns.len())
-                .map(|i| self.weights[i] * r.gyro_to_deg_s[i] * dt)
-                .collect();
-            // The outer angle is locked for most records: the Earth term changes only with it.
-            let along = |beta_deg: f64| {
-                earth.map_or(0.0, |(wn, wu)| {
+            let mut inc = vec![0.0; n];
+            for (i, c) in p.columns.iter().enumerate() {
+                let w = self.weights[i] * r.gyro_to_deg_s[i] * dt;
+                // Chunk by chunk from the table: the columns are not copied whole.
+                let mut offset = 0;
+                for chunk in input.f64_chunks(c)? {
+                    let v = chunk.values();
+                    if let Some(k) = first_non_finite(v) {
+                        let k = offset + k;
+                        return Err(StageError::data(format!(
+                            "column `{c}` is not finite at row {k}"
+                        )));
+                    }
+                    for (s, &x) in inc[offset..offset + v.len()].iter_mut().zip(v.iter()) {
+                        *s += w * x;
+                    }
+                    offset += v.len();
+                }
+            }
+            if let Some((wn, wu)) = earth {
+                // The outer angle is locked for most records: the Earth term changes only with it.
+                let along = |beta_deg: f64| {
                     let beta = beta_deg * DEG;
                     (-wn * beta.sin() + wu * beta.cos()) * dt
-                })
-            };
-            let constant_term = along(beta_const);
-            let mut inc = vec![0.0; n];
-            let mut pieces = Vec::with_capacity(columns[0].len());
-            let (mut rest, mut offset) = (inc.as_mut_slice(), 0);
-            for chunk in &columns[0] {
-                let (piece, tail) = rest.split_at_mut(chunk.len());
-                pieces.push((offset, piece));
-                offset += chunk.len();
-                rest = tail;
-            }
-            // The first non-finite value, by column and then row, as a column-by-column pass
-            // would find it.
-            let bad: Option<(usize, usize)> = pieces
-                .into_par_iter()
-                .enumerate()
-                .filter_map(|(b, (offset, piece))| {
-                    let mut first_bad = None;
-                    for (i, col) in columns.iter().enumerate() {
-                        let v = col[b].values();
-                        if let Some(k) = first_non_finite(v) {
-                            first_bad = Some((i, offset + k));
-                            break;
-                        }
-                        for (s, &x) in piece.iter_mut().zip(v.iter()) {
-                            *s += w[i] * x;
-                        }
+                };
+                let (mut last, mut term) = (beta_const, along(beta_const));
+                for (k, s) in inc.iter_mut().enumerate() {
+                    let beta = outer.as_ref().map_or(beta_const, |o| o[k]);
+                    if beta.to_bits() != last.to_bits() {
+                        (last, term) = (beta, along(beta));
                     }
-                    if first_bad.is_none() && earth.is_some() {
-                        let (mut last, mut term) = (beta_const, constant_term);
-                        for (j, s) in piece.iter_mut().enumerate() {
-                            let beta = outer.as_ref().map_or(beta_const, |o| o[offset + j]);
-                            if beta.to_bits() != last.to_bits() {
-                                (last, term) = (beta, along(beta));
-                            }
-                            *s -= term;
-                        }
-                    }
-                    first_bad
-                })
-                .min();
-            if let Some((i, k)) = bad {
-                return Err(StageError::data(format!(
-                    "column `{}` is not finite at row {k}",
-                    p.columns[i]
-                )));
+                    *s -= term;
+                }
             }
             Ok(inc)
         };
@@ -796,6 +766,38 @@ mod tests {
         let b = t.to_batch().unwrap();
         let b = b.slice(from, b.num_rows() - from);
         Table::new(t.schema().clone(), vec![b]).unwrap()
+    }
+
+    /// `t` with rows `rows` of column `name` set to `value`, in batches of 1000 rows.
+    fn with_values(t: &Table, name: &str, rows: &[usize], value: f64) -> Table {
+        let b = t.to_batch().unwrap();
+        let idx = t.schema().index_of(name).unwrap();
+        let mut v = t.f64_values(name).unwrap();
+        for &k in rows {
+            v[k] = value;
+        }
+        let mut cols = b.columns().to_vec();
+        cols[idx] = f64_array(v);
+        Table::from_columns(t.schema().clone(), &cols, 1000).unwrap()
+    }
+
+    #[test]
+    fn a_non_finite_gyro_or_angle_value_is_named_with_its_first_row() {
+        let (rec, _) = scaled(&sim(3, 60.0));
+        // The first bad row of the first bad column, as a column-by-column pass finds it.
+        let bad = with_values(&rec, "gyro_z", &[1500], f64::NAN);
+        let bad = with_values(&bad, "gyro_y", &[9000, 2500], f64::INFINITY);
+        let err = run_stage(&factory(), "", &[bad]).unwrap_err();
+        assert!(
+            err.contains("column `gyro_y` is not finite at row 2500"),
+            "{err}"
+        );
+        let bad = with_values(&rec, "inner_angle", &[7000, 4200], f64::NAN);
+        let err = run_stage(&factory(), "", &[bad]).unwrap_err();
+        assert!(
+            err.contains("column `inner_angle` is not finite at row 4200"),
+            "{err}"
+        );
     }
 
     #[test]
