@@ -4,6 +4,7 @@
 pub mod allan;
 pub mod allan_fit;
 pub mod angle;
+pub mod bartlett;
 pub mod block_mean;
 pub mod delay;
 pub mod harmonic_fit;

@@ -18,13 +18,25 @@
 //!   quantisation, random walks), so the iid formula `s^2 (X^T W X)^-1` is too optimistic. The
 //!   reported covariance is the sandwich `B M B`, `B = (X^T W X)^-1`, with `M` the Bartlett
 //!   (Newey-West) long-run covariance of the scores `x_k w_k e_k`, computed on their sums over
-//!   blocks of `block_rows` consecutive rows with `lags` block lags. The iid covariance is
-//!   returned too, for comparison.
+//!   blocks of `block_rows` consecutive rows with `lags` block lags
+//!   ([`bartlett_meat`](super::bartlett::bartlett_meat)). The iid covariance is returned too,
+//!   for comparison.
+//! * **Whitened sandwich.** `B M B` is formed as `R^-1 (R^-T M R^-1) R^-T`, with `R^-T` applied
+//!   to each block's score sum before the long-run covariance is taken. Multiplying a computed
+//!   `M` by `B` on both sides instead loses digits to the square of the design's condition: in
+//!   the delay fit at constant rate (`theta - theta_0` and `t - t_0` nearly proportional) it
+//!   moved the `kappa` standard error by 0.15 % and put the `kappa`, `b` correlation at
+//!   -0.99977 where it is -0.99999998.
 
 // Row loops index several parallel slices (rows, weights, residuals) by the same k.
 #![allow(clippy::needless_range_loop)]
 
 use rayon::prelude::*;
+
+use super::bartlett::bartlett_meat;
+
+/// Score blocks summed per parallel task.
+const SCORE_BLOCKS_PER_TASK: usize = 1024;
 
 /// Options of [`robust_fit`].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -320,6 +332,7 @@ where
     let mut iterations = 0;
     let mut converged = false;
     let mut bread = vec![0.0; p * p];
+    let mut rinv = vec![0.0; p * p];
     let mut final_scale;
     loop {
         iterations += 1;
@@ -348,7 +361,7 @@ where
         for t in &tri {
             r.merge(t);
         }
-        let rinv = invert_upper(&r.r, m, p)?;
+        rinv = invert_upper(&r.r, m, p)?;
         let new: Vec<f64> = (0..p)
             .map(|i| (i..p).map(|l| rinv[i * p + l] * r.r[l * m + p]).sum())
             .collect();
@@ -399,66 +412,33 @@ where
     let s2 = wss / (n - p) as f64;
     let cov_iid_s: Vec<f64> = bread.iter().map(|b| b * s2).collect();
 
-    // Block sums of the scores, then Bartlett-weighted autocovariances.
+    // Block sums of the scores (row-major, block by block), then their Bartlett long-run
+    // covariance.
     let block = opts.block_rows.max(1);
-    let sums: Vec<Vec<f64>> = (0..n.div_ceil(block))
-        .into_par_iter()
-        .map(|b| {
-            let mut s = vec![0.0; p];
+    let mut sums = vec![0.0; n.div_ceil(block) * p];
+    sums.par_chunks_mut(SCORE_BLOCKS_PER_TASK * p)
+        .enumerate()
+        .for_each(|(task, part)| {
             let mut x = vec![0.0; p];
-            for k in b * block..((b + 1) * block).min(n) {
-                scaled_row(k, &mut x);
-                let g = w_at(k) * residual[k];
-                for j in 0..p {
-                    s[j] += x[j] * g;
+            for (i, s) in part.chunks_mut(p).enumerate() {
+                let b = task * SCORE_BLOCKS_PER_TASK + i;
+                for k in b * block..((b + 1) * block).min(n) {
+                    scaled_row(k, &mut x);
+                    let g = w_at(k) * residual[k];
+                    for j in 0..p {
+                        s[j] += x[j] * g;
+                    }
+                }
+                // Whitened: R^-T s (R^-1 is upper triangular).
+                for i in (0..p).rev() {
+                    s[i] = (0..=i).map(|l| rinv[l * p + i] * s[l]).sum();
                 }
             }
-            s
-        })
-        .collect();
-    let lags = opts.lags.min(sums.len().saturating_sub(1));
-    // Column-major block sums, so each lag's cross products are plain dot products; the lags
-    // are summed in parallel and merged in lag order (deterministic).
-    let nb = sums.len();
-    let cols: Vec<Vec<f64>> = (0..p)
-        .map(|j| sums.iter().map(|s| s[j]).collect())
-        .collect();
-    let per_lag: Vec<Vec<f64>> = (0..=lags)
-        .into_par_iter()
-        .map(|lag| {
-            // c[i][j] = sum_b u_b[i] u_{b-lag}[j]
-            let mut c = vec![0.0; p * p];
-            for i in 0..p {
-                let u = &cols[i][lag..];
-                for j in 0..p {
-                    let v = &cols[j][..nb - lag];
-                    c[i * p + j] = u.iter().zip(v).map(|(a, b)| a * b).sum::<f64>();
-                }
-            }
-            let wgt = 1.0 - lag as f64 / (lags + 1) as f64;
-            let mut out = vec![0.0; p * p];
-            for i in 0..p {
-                for j in 0..p {
-                    let g = if lag == 0 {
-                        c[i * p + j]
-                    } else {
-                        c[i * p + j] + c[j * p + i]
-                    };
-                    out[i * p + j] = wgt * g;
-                }
-            }
-            out
-        })
-        .collect();
-    let mut meat = vec![0.0; p * p];
-    for m in &per_lag {
-        for (a, b) in meat.iter_mut().zip(m) {
-            *a += b;
-        }
-    }
+        });
+    let meat = bartlett_meat(&sums, p, opts.lags);
     // Small-sample correction n/(n-p), as for the iid formula.
     let dof = n as f64 / (n - p) as f64;
-    let cov_s: Vec<f64> = sandwich(&bread, &meat, p)
+    let cov_s: Vec<f64> = sandwich(&rinv, &meat, p)
         .into_iter()
         .map(|c| c * dof)
         .collect();
@@ -617,6 +597,68 @@ mod tests {
         let (h, i) = (rms(&z_hac), rms(&z_iid));
         assert!((0.7..1.4).contains(&h), "sandwich z rms {h}");
         assert!(i > 5.0, "iid z rms {i}");
+    }
+
+    #[test]
+    fn the_sandwich_of_nearly_collinear_columns_is_that_of_an_equivalent_design() {
+        // Columns t and t + eps t^2 (condition ~ 1e8) against the well-conditioned t, eps t^2
+        // of the same model: beta_a = T^-1 beta_b, so cov_a = T^-1 cov_b T^-T. The whitened
+        // sandwich keeps to the rounding times the condition (1e-8; it measured 3e-11); the
+        // plain `B M B` product, which loses the square of the condition, missed by 1e-5.
+        let n: usize = 20_000;
+        let eps = 1e-4;
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let mut e = 0.0;
+        let y: Vec<f64> = (0..n)
+            .map(|k| {
+                e = 0.95 * e + (rng.random::<f64>() - 0.5);
+                let t = k as f64 / n as f64;
+                1.0 + 2.0 * t + 3.0 * (t + eps * t * t) + e
+            })
+            .collect();
+        let opts = RobustOptions {
+            huber_c: f64::INFINITY,
+            block_rows: 1,
+            lags: 100,
+            ..RobustOptions::default()
+        };
+        let t = |k: usize| k as f64 / n as f64;
+        let a = robust_fit(
+            &y,
+            3,
+            |k, x| {
+                x[0] = 1.0;
+                x[1] = t(k);
+                x[2] = t(k) + eps * t(k) * t(k);
+            },
+            &opts,
+        )
+        .unwrap();
+        let b = robust_fit(
+            &y,
+            3,
+            |k, x| {
+                x[0] = 1.0;
+                x[1] = t(k);
+                x[2] = eps * t(k) * t(k);
+            },
+            &opts,
+        )
+        .unwrap();
+        // T^-1 maps (a, b + c, c) back to (a, b, c): row 1 is (0, 1, -1).
+        let cb = |i: usize, j: usize| b.cov[i * 3 + j];
+        let var_b1 = cb(1, 1) + cb(2, 2) - 2.0 * cb(1, 2);
+        let cov_b1_c = cb(1, 2) - cb(2, 2);
+        let want = [(1, 1, var_b1), (2, 2, cb(2, 2)), (1, 2, cov_b1_c)];
+        for (i, j, w) in want {
+            let got = a.cov[i * 3 + j];
+            assert!(
+                (got - w).abs() <= 1e-8 * w.abs(),
+                "cov[{i}][{j}] {got} vs {w}"
+            );
+        }
+        let corr = a.cov[5] / (a.cov[4] * a.cov[8]).sqrt();
+        assert!(corr.abs() <= 1.0, "correlation {corr}");
     }
 
     #[test]
