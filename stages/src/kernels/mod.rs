@@ -17,3 +17,4 @@ pub mod scan;
 pub mod simulate;
 pub mod spectrum;
 pub mod stretch;
+pub mod weighted_sum;

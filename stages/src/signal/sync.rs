@@ -36,6 +36,7 @@ use crate::kernels::delay::{
 };
 use crate::kernels::scan::{first_non_finite, first_not_increasing};
 use crate::kernels::simulate::{DEG, EARTH_RATE_RAD_S};
+use crate::kernels::weighted_sum::weighted_sum;
 use crate::units::{Kind, Unit, factor};
 
 /// Schema metadata key with the site latitude (recording format).
@@ -514,36 +515,61 @@ impl Stage for SyncStage {
         let half_rows = (RATE_HALF_WINDOW_S * r.fs).round().max(1.0) as usize;
         // The gyro side and the table side are independent until they are compared.
         let gyro_angle = || -> Result<Vec<f64>, StageError> {
-            let mut inc = vec![0.0; n];
-            for (i, c) in p.columns.iter().enumerate() {
-                let w = self.weights[i] * r.gyro_to_deg_s[i] * dt;
-                // Chunk by chunk from the table: the columns are not copied whole.
-                let mut offset = 0;
-                for chunk in input.f64_chunks(c)? {
-                    let v = chunk.values();
-                    if let Some(k) = first_non_finite(v) {
-                        let k = offset + k;
-                        return Err(StageError::data(format!(
-                            "column `{c}` is not finite at row {k}"
-                        )));
-                    }
-                    for (s, &x) in inc[offset..offset + v.len()].iter_mut().zip(v.iter()) {
-                        *s += w * x;
-                    }
-                    offset += v.len();
-                }
-            }
-            if let Some((wn, wu)) = earth {
-                // The outer angle is locked for most records: the Earth term changes only with it.
-                let along = |beta_deg: f64| {
+            let weights: Vec<f64> = (0..p.columns.len())
+                .map(|i| self.weights[i] * r.gyro_to_deg_s[i] * dt)
+                .collect();
+            let chunks: Vec<Vec<Float64Array>> = p
+                .columns
+                .iter()
+                .map(|c| input.f64_chunks(c))
+                .collect::<Result<_, _>>()?;
+            let earth_along = |beta_deg: f64| {
+                earth.map_or(0.0, |(wn, wu)| {
                     let beta = beta_deg * DEG;
                     (-wn * beta.sin() + wu * beta.cos()) * dt
-                };
-                let (mut last, mut term) = (beta_const, along(beta_const));
-                for (k, s) in inc.iter_mut().enumerate() {
-                    let beta = outer.as_ref().map_or(beta_const, |o| o[k]);
+                })
+            };
+            // A locked outer angle makes the Earth term one constant, subtracted in the sum.
+            let minus = if outer.is_none() {
+                earth_along(beta_const)
+            } else {
+                0.0
+            };
+            // Batch by batch from the table (the columns of one table share their batches),
+            // all the columns at once: nothing is copied whole.
+            let mut inc = vec![0.0; n];
+            let mut offset = 0;
+            for b in 0..chunks.first().map_or(0, Vec::len) {
+                let cols: Vec<&[f64]> = chunks.iter().map(|c| c[b].values().as_ref()).collect();
+                let len = cols[0].len();
+                weighted_sum(&cols, &weights, minus, &mut inc[offset..offset + len]);
+                offset += len;
+            }
+            // A non-finite input makes its row's sum non-finite: only then is each column
+            // searched, to name the first bad value of the first column that has one.
+            if let Some(row) = first_non_finite(&inc) {
+                for (c, col) in p.columns.iter().zip(&chunks) {
+                    let mut start = 0;
+                    for chunk in col {
+                        if let Some(k) = first_non_finite(chunk.values()) {
+                            let k = start + k;
+                            return Err(StageError::data(format!(
+                                "column `{c}` is not finite at row {k}"
+                            )));
+                        }
+                        start += chunk.len();
+                    }
+                }
+                return Err(StageError::data(format!(
+                    "the weighted sum of the gyro columns overflows at row {row}"
+                )));
+            }
+            if let Some(outer) = &outer {
+                // The outer angle is locked for most records: the term changes only with it.
+                let (mut last, mut term) = (beta_const, earth_along(beta_const));
+                for (s, &beta) in inc.iter_mut().zip(outer) {
                     if beta.to_bits() != last.to_bits() {
-                        (last, term) = (beta, along(beta));
+                        (last, term) = (beta, earth_along(beta));
                     }
                     *s -= term;
                 }
