@@ -366,49 +366,132 @@ pub fn highpass(v: &[f64], half: usize, out: &mut Vec<f64>) {
 /// # Panics
 /// If the series differ in length.
 pub fn highpass_many<const M: usize>(series: [&[f64]; M], half: usize) -> [Vec<f64>; M] {
-    const RESET: usize = 4096;
     let n = series.first().map_or(0, |v| v.len());
     assert!(series.iter().all(|v| v.len() == n));
     let mut outs: [Vec<f64>; M] = std::array::from_fn(|_| vec![0.0; n]);
-    // The sums restart from scratch every RESET rows, so those stretches are independent and
-    // run in parallel with the same results.
-    split_by_stretch(outs.iter_mut().map(Vec::as_mut_slice), n, RESET)
+    // The sums restart from scratch every HIGHPASS_RESET rows, so those stretches are
+    // independent and run in parallel with the same results.
+    split_by_stretch(outs.iter_mut().map(Vec::as_mut_slice), n, HIGHPASS_RESET)
         .into_par_iter()
         .enumerate()
-        .for_each(|(b, mut piece)| {
-            let k0 = b * RESET;
-            let k1 = (k0 + RESET).min(n);
-            let (mut lo, mut hi) = (k0.saturating_sub(half), (k0 + half + 1).min(n));
-            let reference: [f64; M] = std::array::from_fn(|c| series[c][k0]);
-            let mut sum: [f64; M] =
-                std::array::from_fn(|c| series[c][lo..hi].iter().map(|x| x - reference[c]).sum());
-            let (mut len, mut per_len) = (0, 0.0);
-            for k in k0..k1 {
-                // The window moves by at most one row at each end.
-                let (want_lo, want_hi) = (k.saturating_sub(half), (k + half + 1).min(n));
-                if hi < want_hi {
-                    for c in 0..M {
-                        sum[c] += series[c][hi] - reference[c];
-                    }
-                    hi += 1;
-                }
-                if lo < want_lo {
-                    for c in 0..M {
-                        sum[c] -= series[c][lo] - reference[c];
-                    }
-                    lo += 1;
-                }
-                // One division per row for all the series (and only where the window changes).
-                if hi - lo != len {
-                    len = hi - lo;
-                    per_len = 1.0 / len as f64;
-                }
+        .for_each(|(b, mut piece)| highpass_stretch(series, half, b * HIGHPASS_RESET, &mut piece));
+    outs
+}
+
+/// Rows after which [`highpass_many`]'s window sums restart from a new reference.
+const HIGHPASS_RESET: usize = 4096;
+
+/// Rows `k0 .. k0 + piece[c].len()` of [`highpass_many`] of `series[c]` into `piece[c]`.
+fn highpass_stretch<const M: usize>(
+    series: [&[f64]; M],
+    half: usize,
+    k0: usize,
+    piece: &mut [&mut [f64]],
+) {
+    let n = series.first().map_or(0, |v| v.len());
+    let k1 = k0 + piece.first().map_or(0, |p| p.len());
+    let (mut lo, mut hi) = (k0.saturating_sub(half), (k0 + half + 1).min(n));
+    let reference: [f64; M] = std::array::from_fn(|c| series[c][k0]);
+    let mut sum: [f64; M] =
+        std::array::from_fn(|c| series[c][lo..hi].iter().map(|x| x - reference[c]).sum());
+    let (mut len, mut per_len) = (0, 0.0);
+    for k in k0..k1 {
+        // The window moves by at most one row at each end.
+        let (want_lo, want_hi) = (k.saturating_sub(half), (k + half + 1).min(n));
+        if hi < want_hi {
+            for c in 0..M {
+                sum[c] += series[c][hi] - reference[c];
+            }
+            hi += 1;
+        }
+        if lo < want_lo {
+            for c in 0..M {
+                sum[c] -= series[c][lo] - reference[c];
+            }
+            lo += 1;
+        }
+        // One division per row for all the series (and only where the window changes).
+        if hi - lo != len {
+            len = hi - lo;
+            per_len = 1.0 / len as f64;
+        }
+        for c in 0..M {
+            piece[c][k - k0] = series[c][k] - (reference[c] + sum[c] * per_len);
+        }
+    }
+}
+
+/// [`informative_rows`] of the [`highpass_many`] of `series`, and the filtered values on those
+/// rows only (per series, in row order): the same rows and bits as the two composed, without
+/// storing a filtered series whole. Each stretch is filtered in a scratch buffer, once for the
+/// largest magnitudes and once to mark its rows, and the few stretches that hold fit rows a
+/// third time for their values; filtering is cheaper than writing three record-long arrays.
+pub fn informative_highpassed<const M: usize>(
+    series: [&[f64]; M],
+    half: usize,
+) -> (Vec<usize>, [Vec<f64>; M]) {
+    let n = series.first().map_or(0, |v| v.len());
+    assert!(series.iter().all(|v| v.len() == n));
+    let stretches = n.div_ceil(HIGHPASS_RESET);
+    let scratch = || vec![0.0; M * HIGHPASS_RESET];
+    // Runs `f` on the filtered rows of stretch `b`, one slice per series.
+    let filtered = |b: usize, buf: &mut Vec<f64>, f: &mut dyn FnMut(usize, &[&[f64]])| {
+        let k0 = b * HIGHPASS_RESET;
+        let rows = HIGHPASS_RESET.min(n - k0);
+        let mut piece: Vec<&mut [f64]> = buf
+            .chunks_mut(HIGHPASS_RESET)
+            .map(|c| &mut c[..rows])
+            .collect();
+        highpass_stretch(series, half, k0, &mut piece);
+        let view: Vec<&[f64]> = piece.iter().map(|p| &**p).collect();
+        f(k0, &view);
+    };
+    let largest: Vec<[f64; M]> = (0..stretches)
+        .into_par_iter()
+        .map_init(scratch, |buf, b| {
+            let mut m = [0.0; M];
+            filtered(b, buf, &mut |_, v| {
                 for c in 0..M {
-                    piece[c][k - k0] = series[c][k] - (reference[c] + sum[c] * per_len);
+                    m[c] = largest_magnitude(v[c]);
+                }
+            });
+            m
+        })
+        .collect();
+    let limits: [f64; M] =
+        std::array::from_fn(|c| NEGLIGIBLE * largest.iter().fold(0.0f64, |a, m| a.max(m[c])));
+    let marked: Vec<Vec<usize>> = (0..stretches)
+        .into_par_iter()
+        .map_init(scratch, |buf, b| {
+            let mut rows = Vec::new();
+            filtered(b, buf, &mut |k0, v| {
+                rows.extend(
+                    (0..v[0].len())
+                        .filter(|&i| marks(v, &limits, i))
+                        .map(|i| k0 + i),
+                );
+            });
+            rows
+        })
+        .collect();
+    let rows = neighbourhood(marked.iter().flatten().copied(), half, n);
+    // The rows of each stretch, filtered once more where there are any.
+    let mut values: [Vec<f64>; M] = std::array::from_fn(|_| Vec::with_capacity(rows.len()));
+    let mut buf = scratch();
+    let mut at = 0;
+    while at < rows.len() {
+        let b = rows[at] / HIGHPASS_RESET;
+        let end = at + rows[at..].partition_point(|&k| k < (b + 1) * HIGHPASS_RESET);
+        filtered(b, &mut buf, &mut |k0, v| {
+            for &k in &rows[at..end] {
+                for c in 0..M {
+                    values[c].push(v[c][k - k0]);
                 }
             }
         });
-    outs
+        at = end;
+    }
+    (rows, values)
 }
 
 /// The transpose of [`highpass`] applied to `a`: `out_j = a_j - sum_{k: j in window(k)} a_k /
@@ -455,20 +538,27 @@ pub fn informative_rows(columns: &[&[f64]], half: usize) -> Vec<usize> {
         .iter()
         .map(|c| NEGLIGIBLE * largest_magnitude(c))
         .collect();
-    // Every row within `half` of a marked one, in order: each marked row extends the current
-    // stretch or starts a new one.
+    neighbourhood((0..n).filter(|&k| marks(columns, &limits, k)), half, n)
+}
+
+/// Whether row `k` of `columns` is above its column's limit in any column.
+#[inline]
+fn marks(columns: &[&[f64]], limits: &[f64], k: usize) -> bool {
+    columns
+        .iter()
+        .zip(limits)
+        .any(|(c, &lim)| c[k].abs() > lim && lim > 0.0)
+}
+
+/// Every row within `half` of one of the increasing `marked` rows, in order (clamped to
+/// `0..n`): each marked row extends the current stretch or starts a new one.
+fn neighbourhood(marked: impl Iterator<Item = usize>, half: usize, n: usize) -> Vec<usize> {
     let mut rows = Vec::new();
     let mut covered = 0; // rows below this are already in `rows`
-    for k in 0..n {
-        let marked = columns
-            .iter()
-            .zip(&limits)
-            .any(|(c, &lim)| c[k].abs() > lim && lim > 0.0);
-        if marked {
-            let (from, to) = (k.saturating_sub(half).max(covered), (k + half + 1).min(n));
-            rows.extend(from..to);
-            covered = covered.max(to);
-        }
+    for k in marked {
+        let (from, to) = (k.saturating_sub(half).max(covered), (k + half + 1).min(n));
+        rows.extend(from..to);
+        covered = covered.max(to);
     }
     rows
 }
@@ -565,21 +655,6 @@ fn estimate_delay_on(
 ) -> Result<(DelayFit, f64), FitError> {
     let n = d.len();
     let h = highpass_rows;
-    // Filtered design: theta, t, regressor (+ the constant without filtering). The filter
-    // removes the origins of theta and t, so they are filtered as they are.
-    let (theta, t): (Vec<f64>, Vec<f64>) = if h == 0 {
-        (
-            table.iter().map(|a| a - table[0]).collect(),
-            time.iter().map(|x| x - time[0]).collect(),
-        )
-    } else {
-        (Vec::new(), Vec::new())
-    };
-    let [theta_f, t_f, mut x_f] = if h == 0 {
-        [theta.clone(), t.clone(), regressor.to_vec()]
-    } else {
-        highpass_many([table, time, regressor], h)
-    };
     let mut opts = *opts;
     let reach = (2 * h).div_ceil(opts.block_rows.max(1));
     opts.lags = opts.lags.max(reach);
@@ -587,31 +662,36 @@ fn estimate_delay_on(
 
     // The fit's rows: all of them unfiltered, the informative ones after the high-pass, and
     // the runs they form widened by the filter's reach (plus the interpolation's neighbour),
-    // so that every window the fit's rows need lies whole in a span.
-    let (rows, spans): (Vec<usize>, Vec<(usize, usize)>) = if h == 0 || every_row {
-        ((0..n).collect(), vec![(0, n)])
+    // so that every window the fit's rows need lies whole in a span. With them the design on
+    // those rows: theta, t, regressor (+ the constant without filtering). The filter removes
+    // the origins of theta and t, so they are filtered as they are.
+    let every = || (0..n).collect::<Vec<usize>>();
+    let (rows, spans, [theta_rows, t_rows, mut x_rows]) = if h == 0 {
+        let theta = table.iter().map(|a| a - table[0]).collect();
+        let t = time.iter().map(|x| x - time[0]).collect();
+        (every(), vec![(0, n)], [theta, t, regressor.to_vec()])
+    } else if every_row {
+        (
+            every(),
+            vec![(0, n)],
+            highpass_many([table, time, regressor], h),
+        )
     } else {
-        let rows = informative_rows(&[&x_f, &theta_f, &t_f], h);
+        let (rows, design) = informative_highpassed([table, time, regressor], h);
         let spans = widened_runs(&rows, h + 2, n);
-        (rows, spans)
+        (rows, spans, design)
     };
-    // The fit reads the filtered theta and t only on its rows: keep those, free the rest
-    // (the allocator reuses the buffers for the arrays below).
-    let theta_rows: Vec<f64> = rows.iter().map(|&k| theta_f[k]).collect();
-    let t_rows: Vec<f64> = rows.iter().map(|&k| t_f[k]).collect();
-    drop((theta_f, t_f));
-    // Row `i` of the fit (record row `rows[i]`).
-    let row = |x_f: &[f64], i: usize, out: &mut [f64]| {
-        let k = rows[i];
+    // Row `i` of the fit (record row `rows[i]`), with the regressor `x_rows` of the iteration.
+    let row = |x_rows: &[f64], i: usize, out: &mut [f64]| {
         if h == 0 {
             out[0] = 1.0;
-            out[1] = theta[k];
-            out[2] = t[k];
-            out[3] = x_f[k];
+            out[1] = theta_rows[i];
+            out[2] = t_rows[i];
+            out[3] = x_rows[i];
         } else {
             out[0] = theta_rows[i];
             out[1] = t_rows[i];
-            out[2] = x_f[k];
+            out[2] = x_rows[i];
         }
     };
     // The filtered d on the spans only: a row's window is whole in its span, so the values
@@ -630,11 +710,12 @@ fn estimate_delay_on(
             y.push(part[k - a]);
         }
     }
-    let mut fit = robust_fit(&y, p, |i, o| row(&x_f, i, o), &opts)?;
+    let mut fit = robust_fit(&y, p, |i, o| row(&x_rows, i, o), &opts)?;
     // The refits need the filtered secant only on the fit's rows: compute it on the spans.
     let (mut xs, mut xs_f) = (Vec::new(), Vec::new());
     for _ in 0..2 {
         let guess = fit.coef[p - 1];
+        let mut at = 0;
         for &(a, b) in &spans {
             secant_regressor(
                 &time[a..b],
@@ -644,15 +725,19 @@ fn estimate_delay_on(
                 dt,
                 &mut xs,
             );
-            if h == 0 {
-                x_f[a..b].copy_from_slice(&xs);
+            let values = if h == 0 {
+                &xs
             } else {
                 highpass(&xs, h, &mut xs_f);
-                x_f[a..b].copy_from_slice(&xs_f);
+                &xs_f
+            };
+            while at < rows.len() && rows[at] < b {
+                x_rows[at] = values[rows[at] - a];
+                at += 1;
             }
         }
         // The regressor changes by a fraction of a percent: start from the last weights.
-        fit = robust_fit_from(&y, p, |i, o| row(&x_f, i, o), &opts, Some(&fit.weights))?;
+        fit = robust_fit_from(&y, p, |i, o| row(&x_rows, i, o), &opts, Some(&fit.weights))?;
     }
     let tau = fit.coef[p - 1];
     // Influence of each raw row on tau, for the frozen-quantisation term.
@@ -661,14 +746,14 @@ fn estimate_delay_on(
     let mut influence_f = vec![0.0; n];
     let mut residuals = vec![f64::NAN; n];
     for (i, &k) in rows.iter().enumerate() {
-        row(&x_f, i, &mut xk);
+        row(&x_rows, i, &mut xk);
         influence_f[k] = fit.weights[i] * xk.iter().zip(b).map(|(u, v)| u * v).sum::<f64>();
         residuals[k] = fit.residuals[i];
     }
     // Back through the filter. The filtered influence is zero off the fit's rows, so its
     // transpose is zero farther than `h` from them: the spans (widened by more than `h`, and
     // whole windows inside) give exactly the full-record transpose.
-    drop(x_f);
+    drop(x_rows);
     let influence = if h == 0 {
         influence_f
     } else {
@@ -1212,6 +1297,52 @@ mod tests {
         assert_eq!(rows, want);
         assert!(informative_rows(&[&[0.0; 5]], 2).is_empty());
         assert_eq!(widened_runs(&want, 5, n), vec![(275, 335), (965, 1000)]);
+    }
+
+    #[test]
+    fn informative_highpassed_rows_and_values_are_those_of_the_whole_filtered_series() {
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        for (n, half) in [
+            (0, 3),
+            (1, 3),
+            (4095, 10),
+            (4097, 2000),
+            (30_000, 1000),
+            (30_000, 5000),
+        ] {
+            // Ramps with steps (rate changes) near stretch edges and noise: marked rows in
+            // some stretches, neighbourhoods that cross edges.
+            let steps = [100, 4090, 4100, 12_288, 20_000];
+            let series: Vec<Vec<f64>> = (0..3)
+                .map(|c| {
+                    let mut a = 1e5 * f64::from(c);
+                    (0..n)
+                        .map(|k| {
+                            let rate = 0.3 + steps.iter().filter(|&&s| k >= s).count() as f64;
+                            a += rate + 1e-4 * (rng.random::<f64>() - 0.5);
+                            a
+                        })
+                        .collect()
+                })
+                .collect();
+            let refs = [series[0].as_slice(), &series[1], &series[2]];
+            let whole = highpass_many(refs, half);
+            let want_rows = informative_rows(&[&whole[0], &whole[1], &whole[2]], half);
+            let (rows, values) = informative_highpassed(refs, half);
+            assert_eq!(rows, want_rows, "n {n} half {half}");
+            for c in 0..3 {
+                let want: Vec<u64> = rows.iter().map(|&k| whole[c][k].to_bits()).collect();
+                let got: Vec<u64> = values[c].iter().map(|x| x.to_bits()).collect();
+                assert_eq!(got, want, "n {n} half {half} series {c}");
+            }
+            if (n, half) == (30_000, 1000) {
+                assert!(
+                    !rows.is_empty() && rows.len() < n,
+                    "n {n} half {half}: {} rows",
+                    rows.len()
+                );
+            }
+        }
     }
 
     /// The fit on the informative rows against the same fit on every row: a spin-up, then
