@@ -351,6 +351,112 @@ pub fn frozen_quantisation_variance(
     (sigma2 * extra.max(0.0), sigma2.sqrt())
 }
 
+/// [`frozen_quantisation_variance`] of a record whose residuals are `residuals[i]` on the fit
+/// rows `rows[i]` (NaN elsewhere) and whose influence is `influence[s]` on span `spans[s]`
+/// (zero elsewhere), with the same bits, without record-long arrays. `rows` and `spans` are
+/// increasing, the spans disjoint, and every fit row in a span.
+///
+/// Frozen stretches are found by the same walk from the record's start, but it skips ahead to
+/// each span: a row whose table angle is two quanta or more from the row before certainly
+/// starts a stretch (the stretch before held within one quantum of its first row), so the walk
+/// resumes at the last such row before the span, or goes through the gap where there is none
+/// (a table at rest). Only stretches that hold span rows contribute.
+///
+/// # Panics
+/// If a span reaches beyond `table`, or the lengths of `rows` and `residuals`, or of `spans`
+/// and `influence` (or a span and its influence), differ.
+pub fn frozen_quantisation_variance_on_spans(
+    table: &[f64],
+    (rows, residuals): (&[usize], &[f64]),
+    (spans, influence): (&[(usize, usize)], &[Vec<f64>]),
+    quantum_deg: f64,
+    block: usize,
+) -> (f64, f64) {
+    let n = table.len();
+    assert_eq!(rows.len(), residuals.len());
+    assert_eq!(spans.len(), influence.len());
+    assert!(
+        spans
+            .iter()
+            .zip(influence)
+            .all(|(&(a, b), inf)| a <= b && b <= n && inf.len() == b - a)
+    );
+    let mut frozen = vec![false; rows.len()];
+    let mut extra = 0.0;
+    // The walk: the open stretch starts at `start` and holds span rows when `touched`, with
+    // those rows' influence summed; row `k` is the next to examine, `next` the first span not
+    // yet passed.
+    let (mut start, mut k, mut next) = (0, 0, 0);
+    let (mut sum, mut sum2, mut touched) = (0.0, 0.0, false);
+    let mut skipped_to = None;
+    loop {
+        while next < spans.len() && spans[next].1 <= k {
+            next += 1;
+        }
+        if !touched {
+            let Some(&(a, _)) = spans.get(next) else {
+                break; // no stretch from here on holds a span row
+            };
+            // Skip to the last certain start up to the span, once per span.
+            if k < a && skipped_to != Some(next) {
+                skipped_to = Some(next);
+                if let Some(r) = (k.max(1)..=a)
+                    .rev()
+                    .find(|&r| (table[r] - table[r - 1]).abs() >= 2.0 * quantum_deg)
+                {
+                    (start, k) = (r, r);
+                }
+            }
+        }
+        if k > start && (k == n || (table[k] - table[start]).abs() >= quantum_deg) {
+            // The stretch start..k ends.
+            if touched && k - start >= 2 {
+                let first = rows.partition_point(|&j| j < start);
+                let last = rows.partition_point(|&j| j < k);
+                frozen[first..last].fill(true);
+                extra += sum * sum - sum2;
+            }
+            (sum, sum2, touched) = (0.0, 0.0, false);
+            start = k;
+        }
+        if k == n {
+            break;
+        }
+        if let Some(&(a, _)) = spans.get(next).filter(|&&(a, _)| a <= k) {
+            let x = influence[next][k - a];
+            sum += x;
+            sum2 += x * x;
+            touched = true;
+        }
+        k += 1;
+    }
+    let block = block.max(2);
+    let (mut ss, mut count) = (0.0, 0usize);
+    let mut i0 = 0;
+    while i0 < rows.len() {
+        let b0 = rows[i0] / block;
+        let i1 = i0 + rows[i0..].partition_point(|&k| k / block == b0);
+        let members: Vec<usize> = (i0..i1)
+            .filter(|&i| !frozen[i] && !residuals[i].is_nan())
+            .collect();
+        i0 = i1;
+        if members.len() < 2 {
+            continue;
+        }
+        let mean = members.iter().map(|&i| residuals[i]).sum::<f64>() / members.len() as f64;
+        ss += members
+            .iter()
+            .map(|&i| (residuals[i] - mean).powi(2))
+            .sum::<f64>();
+        count += members.len() - 1;
+    }
+    if count == 0 {
+        return (0.0, 0.0);
+    }
+    let sigma2 = ss / count as f64;
+    (sigma2 * extra.max(0.0), sigma2.sqrt())
+}
+
 /// Running-mean high-pass: `out_k = v_k - mean(v[k-half ..= k+half])`, the window truncated
 /// at the ends. The window sums are kept relative to a reference value that is renewed every
 /// few thousand rows, so accumulated angles of 1e6 deg lose no precision.
@@ -740,36 +846,42 @@ fn estimate_delay_on(
         fit = robust_fit_from(&y, p, |i, o| row(&x_rows, i, o), &opts, Some(&fit.weights))?;
     }
     let tau = fit.coef[p - 1];
-    // Influence of each raw row on tau, for the frozen-quantisation term.
+    // Influence of each raw row on tau, for the frozen-quantisation term, on the spans: the
+    // filtered influence is zero off the fit's rows, so its transpose through the filter is
+    // zero farther than `h` from them, and the spans (widened by more than `h`, with whole
+    // windows inside) give exactly the full record's transpose.
     let b = &fit.bread[(p - 1) * p..p * p];
     let mut xk = vec![0.0; p];
-    let mut influence_f = vec![0.0; n];
-    let mut residuals = vec![f64::NAN; n];
-    for (i, &k) in rows.iter().enumerate() {
-        row(&x_rows, i, &mut xk);
-        influence_f[k] = fit.weights[i] * xk.iter().zip(b).map(|(u, v)| u * v).sum::<f64>();
-        residuals[k] = fit.residuals[i];
-    }
-    // Back through the filter. The filtered influence is zero off the fit's rows, so its
-    // transpose is zero farther than `h` from them: the spans (widened by more than `h`, and
-    // whole windows inside) give exactly the full-record transpose.
+    let mut at = 0;
+    let mut part = Vec::new();
+    let influence: Vec<Vec<f64>> = spans
+        .iter()
+        .map(|&(a, b_end)| {
+            let mut filtered = vec![0.0; b_end - a];
+            while at < rows.len() && rows[at] < b_end {
+                row(&x_rows, at, &mut xk);
+                filtered[rows[at] - a] =
+                    fit.weights[at] * xk.iter().zip(b).map(|(u, v)| u * v).sum::<f64>();
+                at += 1;
+            }
+            if h == 0 {
+                filtered
+            } else {
+                highpass_transpose(&filtered, h, &mut part);
+                std::mem::take(&mut part)
+            }
+        })
+        .collect();
     drop(x_rows);
-    let influence = if h == 0 {
-        influence_f
-    } else {
-        let mut full = vec![0.0; n];
-        let mut part = Vec::new();
-        for &(a, b) in &spans {
-            highpass_transpose(&influence_f[a..b], h, &mut part);
-            full[a..b].copy_from_slice(&part);
-        }
-        drop(influence_f);
-        full
-    };
     let block = (1.0 / dt).round() as usize;
-    let (extra, sigma_q) =
-        frozen_quantisation_variance(table, &residuals, &influence, quantum_deg, block);
-    drop((residuals, influence));
+    let (extra, sigma_q) = frozen_quantisation_variance_on_spans(
+        table,
+        (&rows, &fit.residuals),
+        (&spans, &influence),
+        quantum_deg,
+        block,
+    );
+    drop(influence);
     let se = fit.std_err(p - 1);
     let mut global = fixed_delay(time, d, table, local_rate, dt, tau, &opts)?;
     global.delay_std_s = Some((se * se + extra).sqrt());
@@ -1340,6 +1452,72 @@ mod tests {
                     !rows.is_empty() && rows.len() < n,
                     "n {n} half {half}: {} rows",
                     rows.len()
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn the_frozen_term_on_spans_is_that_of_the_record_long_arrays() {
+        let mut rng = ChaCha8Rng::seed_from_u64(17);
+        let q = 1e-3;
+        for case in 0..40 {
+            // A quantised table angle: at rest, creeping (frozen for a few rows at a time),
+            // then moving, in a random order of phases, so that spans start at rest, in a
+            // creep and while moving, and frozen stretches cross span edges.
+            let n = 200 + case * 53;
+            let mut a: f64 = 0.0;
+            let mut phase_rate = 0.0;
+            let table: Vec<f64> = (0..n)
+                .map(|k| {
+                    if k % 97 == 0 {
+                        phase_rate = [0.0, 0.3 * q, 5.0 * q][rng.random_range(0..3)];
+                    }
+                    a += phase_rate;
+                    (a / q).round() * q
+                })
+                .collect();
+            // Fit rows: a few runs; spans: the runs widened, merged where they touch.
+            let mut rows = Vec::new();
+            let mut k = rng.random_range(0..20);
+            while k < n {
+                let len = rng.random_range(1..30);
+                rows.extend(k..(k + len).min(n));
+                k += len + rng.random_range(1..120);
+            }
+            let spans = widened_runs(&rows, rng.random_range(0..6), n);
+            let residuals: Vec<f64> = rows.iter().map(|_| rng.random::<f64>() - 0.5).collect();
+            let influence: Vec<Vec<f64>> = spans
+                .iter()
+                .map(|&(a, b)| (a..b).map(|_| rng.random::<f64>() - 0.3).collect())
+                .collect();
+            let mut full_residuals = vec![f64::NAN; n];
+            for (&k, &r) in rows.iter().zip(&residuals) {
+                full_residuals[k] = r;
+            }
+            let mut full_influence = vec![0.0; n];
+            for (&(a, b), inf) in spans.iter().zip(&influence) {
+                full_influence[a..b].copy_from_slice(inf);
+            }
+            for quantum in [q, 0.0] {
+                let want = frozen_quantisation_variance(
+                    &table,
+                    &full_residuals,
+                    &full_influence,
+                    quantum,
+                    7,
+                );
+                let got = frozen_quantisation_variance_on_spans(
+                    &table,
+                    (&rows, &residuals),
+                    (&spans, &influence),
+                    quantum,
+                    7,
+                );
+                assert_eq!(
+                    (got.0.to_bits(), got.1.to_bits()),
+                    (want.0.to_bits(), want.1.to_bits()),
+                    "case {case}, quantum {quantum}: {got:?} vs {want:?}"
                 );
             }
         }
