@@ -293,79 +293,25 @@ pub fn secant_regressor(
 /// `c` plus a delay step, so it never shows in the residuals, yet it moves `tau` by up to a
 /// quantum over the rate step. Its size is the quantisation noise seen while moving (where the
 /// same errors are scrambled every sample): `sigma_q^2`, the variance of the residuals on
-/// moving rows after removing their `block`-row means (`residuals` per row, NaN for rows the
-/// fit did not use). Rows belong to one frozen stretch while
+/// moving rows after removing their `block`-row means (`residuals[i]` of the fit row
+/// `rows[i]`). Rows belong to one frozen stretch while
 /// the table angle stays within `quantum_deg` of the stretch's first row. With `a_k` the
 /// influence of row `k` on `tau` (weight times the `tau` row of `(X^T W X)^-1 x_k`), a
 /// stretch adds `sigma_q^2 ((sum a)^2 - sum a^2)` (the white part is in the sandwich already).
 /// Returns `(variance, sigma_q)`.
-pub fn frozen_quantisation_variance(
-    table: &[f64],
-    residuals: &[f64],
-    influence: &[f64],
-    quantum_deg: f64,
-    block: usize,
-) -> (f64, f64) {
-    let n = table.len();
-    // Frozen stretches as row ranges (only those of two rows or more matter).
-    let mut runs = Vec::new();
-    let mut start = 0;
-    for k in 1..=n {
-        if k == n || (table[k] - table[start]).abs() >= quantum_deg {
-            if k - start >= 2 {
-                runs.push((start, k));
-            }
-            start = k;
-        }
-    }
-    let mut frozen = vec![false; n];
-    for &(a, b) in &runs {
-        frozen[a..b].fill(true);
-    }
-    let block = block.max(2);
-    let (mut ss, mut count) = (0.0, 0usize);
-    for b0 in (0..n).step_by(block) {
-        let rows: Vec<usize> = (b0..(b0 + block).min(n))
-            .filter(|&k| !frozen[k] && !residuals[k].is_nan())
-            .collect();
-        if rows.len() < 2 {
-            continue;
-        }
-        let mean = rows.iter().map(|&k| residuals[k]).sum::<f64>() / rows.len() as f64;
-        ss += rows
-            .iter()
-            .map(|&k| (residuals[k] - mean).powi(2))
-            .sum::<f64>();
-        count += rows.len() - 1;
-    }
-    if count == 0 {
-        return (0.0, 0.0);
-    }
-    let sigma2 = ss / count as f64;
-    let mut extra = 0.0;
-    for &(a, b) in &runs {
-        let s: f64 = influence[a..b].iter().sum();
-        let s2: f64 = influence[a..b].iter().map(|x| x * x).sum();
-        extra += s * s - s2;
-    }
-    (sigma2 * extra.max(0.0), sigma2.sqrt())
-}
-
-/// [`frozen_quantisation_variance`] of a record whose residuals are `residuals[i]` on the fit
-/// rows `rows[i]` (NaN elsewhere) and whose influence is `influence[s]` on span `spans[s]`
-/// (zero elsewhere), with the same bits, without record-long arrays. `rows` and `spans` are
-/// increasing, the spans disjoint, and every fit row in a span.
 ///
-/// Frozen stretches are found by the same walk from the record's start, but it skips ahead to
-/// each span: a row whose table angle is two quanta or more from the row before certainly
-/// starts a stretch (the stretch before held within one quantum of its first row), so the walk
-/// resumes at the last such row before the span, or goes through the gap where there is none
-/// (a table at rest). Only stretches that hold span rows contribute.
+/// The influence is `influence[s]` on span `spans[s]` and zero elsewhere; `rows` and `spans`
+/// are increasing, the spans disjoint, and every fit row in a span. Frozen stretches are found
+/// by a walk from the record's start that skips ahead to each span: a row whose table angle is
+/// two quanta or more from the row before certainly starts a stretch (the stretch before held
+/// within one quantum of its first row), so the walk resumes at the last such row before the
+/// span, or goes through the gap where there is none (a table at rest). Only stretches that
+/// hold span rows contribute, so no array is as long as the record.
 ///
 /// # Panics
 /// If a span reaches beyond `table`, or the lengths of `rows` and `residuals`, or of `spans`
 /// and `influence` (or a span and its influence), differ.
-pub fn frozen_quantisation_variance_on_spans(
+pub fn frozen_quantisation_variance(
     table: &[f64],
     (rows, residuals): (&[usize], &[f64]),
     (spans, influence): (&[(usize, usize)], &[Vec<f64>]),
@@ -874,7 +820,7 @@ fn estimate_delay_on(
         .collect();
     drop(x_rows);
     let block = (1.0 / dt).round() as usize;
-    let (extra, sigma_q) = frozen_quantisation_variance_on_spans(
+    let (extra, sigma_q) = frozen_quantisation_variance(
         table,
         (&rows, &fit.residuals),
         (&spans, &influence),
@@ -1457,6 +1403,60 @@ mod tests {
         }
     }
 
+    /// The definition on record-long arrays: residuals NaN off the fit rows, influence zero
+    /// off the spans.
+    fn frozen_term_of_whole_record(
+        table: &[f64],
+        residuals: &[f64],
+        influence: &[f64],
+        quantum_deg: f64,
+        block: usize,
+    ) -> (f64, f64) {
+        let n = table.len();
+        // Frozen stretches as row ranges (only those of two rows or more matter).
+        let mut runs = Vec::new();
+        let mut start = 0;
+        for k in 1..=n {
+            if k == n || (table[k] - table[start]).abs() >= quantum_deg {
+                if k - start >= 2 {
+                    runs.push((start, k));
+                }
+                start = k;
+            }
+        }
+        let mut frozen = vec![false; n];
+        for &(a, b) in &runs {
+            frozen[a..b].fill(true);
+        }
+        let block = block.max(2);
+        let (mut ss, mut count) = (0.0, 0usize);
+        for b0 in (0..n).step_by(block) {
+            let rows: Vec<usize> = (b0..(b0 + block).min(n))
+                .filter(|&k| !frozen[k] && !residuals[k].is_nan())
+                .collect();
+            if rows.len() < 2 {
+                continue;
+            }
+            let mean = rows.iter().map(|&k| residuals[k]).sum::<f64>() / rows.len() as f64;
+            ss += rows
+                .iter()
+                .map(|&k| (residuals[k] - mean).powi(2))
+                .sum::<f64>();
+            count += rows.len() - 1;
+        }
+        if count == 0 {
+            return (0.0, 0.0);
+        }
+        let sigma2 = ss / count as f64;
+        let mut extra = 0.0;
+        for &(a, b) in &runs {
+            let s: f64 = influence[a..b].iter().sum();
+            let s2: f64 = influence[a..b].iter().map(|x| x * x).sum();
+            extra += s * s - s2;
+        }
+        (sigma2 * extra.max(0.0), sigma2.sqrt())
+    }
+
     #[test]
     fn the_frozen_term_on_spans_is_that_of_the_record_long_arrays() {
         let mut rng = ChaCha8Rng::seed_from_u64(17);
@@ -1500,14 +1500,14 @@ mod tests {
                 full_influence[a..b].copy_from_slice(inf);
             }
             for quantum in [q, 0.0] {
-                let want = frozen_quantisation_variance(
+                let want = frozen_term_of_whole_record(
                     &table,
                     &full_residuals,
                     &full_influence,
                     quantum,
                     7,
                 );
-                let got = frozen_quantisation_variance_on_spans(
+                let got = frozen_quantisation_variance(
                     &table,
                     (&rows, &residuals),
                     (&spans, &influence),

@@ -19,7 +19,7 @@
 //!   reported covariance is the sandwich `B M B`, `B = (X^T W X)^-1`, with `M` the Bartlett
 //!   (Newey-West) long-run covariance of the scores `x_k w_k e_k`, computed on their sums over
 //!   blocks of `block_rows` consecutive rows with `lags` block lags
-//!   ([`bartlett_meat`](super::bartlett::bartlett_meat)). The iid covariance is returned too,
+//!   ([`bartlett_meat`]). The iid covariance is returned too,
 //!   for comparison.
 //! * **Whitened sandwich.** `B M B` is formed as `R^-1 (R^-T M R^-1) R^-T`, with `R^-T` applied
 //!   to each block's score sum before the long-run covariance is taken. Multiplying a computed
