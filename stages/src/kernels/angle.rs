@@ -30,6 +30,24 @@ pub fn unwrap(time: &[f64], angle: &[f64], period: f64, out: &mut Vec<f64>) {
     }
 }
 
+/// [`unwrap`] in the angle's own buffer: already unwrapped input (as `sync` hands it on) stays
+/// where it is instead of being copied, and wrapped input is replaced by its unwrapped angles.
+pub fn unwrap_in_place(time: &[f64], angle: &mut Vec<f64>, period: f64) {
+    if angle.is_empty() {
+        return;
+    }
+    if has_no_turns(time, angle, period) {
+        // The bits of `unwrap`'s copy: `+ 0.0` turns a -0.0 after the first row into +0.0.
+        for a in &mut angle[1..] {
+            *a += 0.0;
+        }
+    } else {
+        let mut out = Vec::new();
+        unwrap_by_turns(time, angle, period, &mut out);
+        *angle = out;
+    }
+}
+
 /// [`unwrap`] by deciding the turns of every row (`out` is cleared, `angle` not empty).
 fn unwrap_by_turns(time: &[f64], angle: &[f64], period: f64, out: &mut Vec<f64>) {
     let n = angle.len();
@@ -162,7 +180,14 @@ pub fn winding(x: f64) -> f64 {
 /// that lie on a boundary to rounding (an angle counted in turn `j` is never reported just
 /// below 2 pi).
 pub fn wrap_tau(x: f64) -> f64 {
-    let r = x - winding(x) * TAU;
+    wrap_in_turn(x, winding(x))
+}
+
+/// [`wrap_tau`] of an angle whose [`winding`] is known to be `turn` (the rows of one
+/// revolution), without computing it again.
+#[inline]
+pub fn wrap_in_turn(x: f64, turn: f64) -> f64 {
+    let r = x - turn * TAU;
     if r >= TAU { 0.0 } else { r.max(0.0) }
 }
 
@@ -207,6 +232,24 @@ mod tests {
         let wrapped: Vec<f64> = time.iter().map(|t| (60.0 * t) % 360.0).collect();
         assert!(!has_no_turns(&time, &wrapped, 360.0));
         assert!(!has_no_turns(&time[..1300], &wrapped[..1300], 360.0));
+    }
+
+    #[test]
+    fn unwrapping_in_place_gives_the_bits_of_unwrap() {
+        let time = steps(3000);
+        let ramp: Vec<f64> = (0..3000).map(|i| -0.0 - 0.3 * f64::from(i)).collect();
+        let mut wrapped: Vec<f64> = ramp.iter().map(|a| a.rem_euclid(360.0)).collect();
+        wrapped[7] = -0.0;
+        let mut signed = ramp.clone();
+        signed[5] = -0.0;
+        for angle in [ramp, wrapped, signed, vec![-0.0], Vec::new()] {
+            let mut want = Vec::new();
+            unwrap(&time[..angle.len()], &angle, 360.0, &mut want);
+            let mut got = angle.clone();
+            unwrap_in_place(&time[..angle.len()], &mut got, 360.0);
+            let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&got), bits(&want));
+        }
     }
 
     #[test]

@@ -57,13 +57,16 @@ pub fn cut_revolutions(theta: &[f64], time: &[f64], tolerance: f64) -> Revolutio
     }
     // Runs of rows with the same winding number.
     let mut runs: Vec<(usize, usize, f64)> = Vec::new();
-    let mut start = 0;
-    for i in 1..=n {
-        if i == n || winding(theta[i]) != winding(theta[start]) {
-            runs.push((start, i, winding(theta[start])));
-            start = i;
+    // The winding of the run's first row is kept, not found again for every row.
+    let (mut start, mut turn) = (0, winding(theta[0]));
+    for (i, &a) in theta.iter().enumerate().skip(1) {
+        let next = winding(a);
+        if next != turn {
+            runs.push((start, i, turn));
+            (start, turn) = (i, next);
         }
     }
+    runs.push((start, n, turn));
     let mut complete = vec![false; runs.len()];
     for r in 1..runs.len().saturating_sub(1) {
         let (s, e, w) = runs[r];

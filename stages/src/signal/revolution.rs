@@ -12,7 +12,7 @@ use sagnac_engine::{
 use serde::Deserialize;
 
 use crate::columns::unit_in;
-use crate::kernels::angle::{unwrap, wrap_tau};
+use crate::kernels::angle::{unwrap_in_place, winding, wrap_in_turn, wrap_tau};
 use crate::kernels::revolution::{Revolution, RevolutionCut, cut_revolutions};
 use crate::kernels::rounding;
 use crate::kernels::scan::first_non_finite;
@@ -185,19 +185,18 @@ impl Stage for RevolutionStage {
             .check(input.schema())
             .map_err(|e| StageError::Internal(e.to_string()))?;
         let time = input.f64_column(&self.params.time)?;
-        let radians: Vec<f64> = input
+        let mut theta: Vec<f64> = input
             .f64_column(&self.params.angle)?
             .iter()
             .map(|a| a * unit.si)
             .collect();
-        if let Some(i) = first_non_finite(&radians) {
+        if let Some(i) = first_non_finite(&theta) {
             return Err(StageError::data(format!(
                 "`{}` is not finite at row {i}",
                 self.params.angle
             )));
         }
-        let mut theta = Vec::new();
-        unwrap(&time, &radians, std::f64::consts::TAU, &mut theta);
+        unwrap_in_place(&time, &mut theta, std::f64::consts::TAU);
         let mut cut = cut_revolutions(&theta, &time, self.params.tolerance_deg.to_radians());
         let unsteady = drop_unsteady(&mut cut, self.params.rate_tolerance);
         if cut.revolutions.is_empty() {
@@ -252,30 +251,46 @@ impl RevolutionStage {
         const NONE: u32 = u32::MAX;
         let schema = self.main_schema(input.schema());
         let n = theta.len();
-        // Revolution of each row (`NONE` = incomplete).
-        let mut rev_of: Vec<u32> = vec![NONE; n];
-        for (i, r) in cut.revolutions.iter().enumerate() {
-            let idx = u32::try_from(i)
+        let index = |i: usize| {
+            u32::try_from(i)
                 .ok()
                 .filter(|&i| i != NONE)
-                .ok_or_else(|| StageError::data("more than 4e9 revolutions"))?;
-            rev_of[r.start_row..r.end_row].fill(idx);
-        }
-        let ranges: Vec<(usize, usize)> = match self.params.incomplete {
-            Incomplete::Drop => cut
-                .revolutions
-                .iter()
-                .map(|r| (r.start_row, r.end_row))
-                .collect(),
-            Incomplete::Keep => vec![(0, n)],
+                .ok_or_else(|| StageError::data("more than 4e9 revolutions"))
         };
-        let ranges = merge_adjacent(&ranges);
-        // The wrapped angle of every kept row in one buffer, sliced along the output batches,
-        // so that later stages read it whole without a copy.
-        let kept: Vec<f64> = ranges
-            .iter()
-            .flat_map(|&(s, e)| theta[s..e].iter().map(|&a| wrap_tau(a)))
-            .collect();
+        // The wrapped angle and the revolution of every kept row, each in one buffer sliced
+        // along the output batches, so that later stages read them whole without a copy.
+        // Kept revolutions (the usual case) are wrapped in their own turn, known for all their
+        // rows; kept incomplete rows have their turns found row by row and a null revolution.
+        let (ranges, kept, revolution) = match self.params.incomplete {
+            Incomplete::Drop => {
+                let ranges: Vec<(usize, usize)> = cut
+                    .revolutions
+                    .iter()
+                    .map(|r| (r.start_row, r.end_row))
+                    .collect();
+                let rows = cut.revolutions.iter().map(Revolution::rows).sum();
+                let (mut kept, mut revolution) =
+                    (Vec::with_capacity(rows), Vec::with_capacity(rows));
+                for (i, r) in cut.revolutions.iter().enumerate() {
+                    let turn = winding(theta[r.start_row]);
+                    kept.extend(
+                        theta[r.start_row..r.end_row]
+                            .iter()
+                            .map(|&a| wrap_in_turn(a, turn)),
+                    );
+                    revolution.extend(std::iter::repeat_n(index(i)?, r.rows()));
+                }
+                (merge_adjacent(&ranges), kept, UInt32Array::from(revolution))
+            }
+            Incomplete::Keep => {
+                let mut revolution: Vec<Option<u32>> = vec![None; n];
+                for (i, r) in cut.revolutions.iter().enumerate() {
+                    revolution[r.start_row..r.end_row].fill(Some(index(i)?));
+                }
+                let kept = theta.iter().map(|&a| wrap_tau(a)).collect();
+                (vec![(0, n)], kept, UInt32Array::from(revolution))
+            }
+        };
         let kept = Float64Array::from(kept);
         let mut kept_offset = 0;
         let mut batches = Vec::new();
@@ -292,13 +307,7 @@ impl RevolutionStage {
                     let end = (start + batch_rows.max(1)).min(e);
                     let slice = batch.slice(start - b0, end - start);
                     let mut columns: Vec<ArrayRef> = slice.columns().to_vec();
-                    let revs = &rev_of[start..end];
-                    let revs = if revs.contains(&NONE) {
-                        revs.iter().map(|&r| (r != NONE).then_some(r)).collect()
-                    } else {
-                        UInt32Array::from(revs.to_vec())
-                    };
-                    columns.push(Arc::new(revs));
+                    columns.push(Arc::new(revolution.slice(kept_offset, end - start)));
                     columns.push(Arc::new(kept.slice(kept_offset, end - start)));
                     kept_offset += end - start;
                     batches.push(RecordBatch::try_new(schema.clone(), columns)?);
