@@ -746,29 +746,34 @@ fn estimate_delay_on(
             out[2] = x_rows[i];
         }
     };
+    // The fit's rows in each span, as a range of indices into `rows`.
+    let span_rows: Vec<std::ops::Range<usize>> = spans
+        .iter()
+        .scan(0, |at, &(_, b)| {
+            let from = *at;
+            *at += rows[from..].partition_point(|&k| k < b);
+            Some(from..*at)
+        })
+        .collect();
     // The filtered d on the spans only: a row's window is whole in its span, so the values
     // are those of the whole record's filter (to rounding).
     let mut y = Vec::with_capacity(rows.len());
     let mut part = Vec::new();
-    let mut next = rows.iter().peekable();
-    for &(a, b) in &spans {
+    for (&(a, b), fit_rows) in spans.iter().zip(&span_rows) {
         if h == 0 {
             part.clear();
             part.extend_from_slice(&d[a..b]);
         } else {
             highpass(&d[a..b], h, &mut part);
         }
-        while let Some(&k) = next.next_if(|&&k| k < b) {
-            y.push(part[k - a]);
-        }
+        y.extend(rows[fit_rows.clone()].iter().map(|&k| part[k - a]));
     }
     let mut fit = robust_fit(&y, p, |i, o| row(&x_rows, i, o), &opts)?;
     // The refits need the filtered secant only on the fit's rows: compute it on the spans.
     let (mut xs, mut xs_f) = (Vec::new(), Vec::new());
     for _ in 0..2 {
         let guess = fit.coef[p - 1];
-        let mut at = 0;
-        for &(a, b) in &spans {
+        for (&(a, b), fit_rows) in spans.iter().zip(&span_rows) {
             secant_regressor(
                 &time[a..b],
                 &table[a..b],
@@ -783,9 +788,8 @@ fn estimate_delay_on(
                 highpass(&xs, h, &mut xs_f);
                 &xs_f
             };
-            while at < rows.len() && rows[at] < b {
-                x_rows[at] = values[rows[at] - a];
-                at += 1;
+            for i in fit_rows.clone() {
+                x_rows[i] = values[rows[i] - a];
             }
         }
         // The regressor changes by a fraction of a percent: start from the last weights.
@@ -798,17 +802,15 @@ fn estimate_delay_on(
     // windows inside) give exactly the full record's transpose.
     let b = &fit.bread[(p - 1) * p..p * p];
     let mut xk = vec![0.0; p];
-    let mut at = 0;
-    let mut part = Vec::new();
     let influence: Vec<Vec<f64>> = spans
         .iter()
-        .map(|&(a, b_end)| {
+        .zip(&span_rows)
+        .map(|(&(a, b_end), fit_rows)| {
             let mut filtered = vec![0.0; b_end - a];
-            while at < rows.len() && rows[at] < b_end {
-                row(&x_rows, at, &mut xk);
-                filtered[rows[at] - a] =
-                    fit.weights[at] * xk.iter().zip(b).map(|(u, v)| u * v).sum::<f64>();
-                at += 1;
+            for i in fit_rows.clone() {
+                row(&x_rows, i, &mut xk);
+                filtered[rows[i] - a] =
+                    fit.weights[i] * xk.iter().zip(b).map(|(u, v)| u * v).sum::<f64>();
             }
             if h == 0 {
                 filtered

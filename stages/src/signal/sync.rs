@@ -564,7 +564,7 @@ impl Stage for SyncStage {
                     "the weighted sum of the gyro columns overflows at row {row}"
                 )));
             }
-            if let Some(outer) = &outer {
+            if let (Some(outer), Some(_)) = (&outer, earth) {
                 // The outer angle is locked for most records: the term changes only with it.
                 let (mut last, mut term) = (beta_const, earth_along(beta_const));
                 for (s, &beta) in inc.iter_mut().zip(outer) {
