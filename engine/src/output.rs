@@ -12,6 +12,8 @@ use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, ZstdLevel};
 use parquet::file::metadata::KeyValue;
 use parquet::file::properties::WriterProperties;
+use parquet::schema::types::ColumnPath;
+use rayon::prelude::*;
 use serde_json::{Map, Value, json};
 
 use crate::table::Table;
@@ -77,12 +79,20 @@ pub fn write_parquet(path: &Path, table: &Table) -> Result<(), String> {
         .iter()
         .map(|(k, v)| KeyValue::new(k.clone(), v.clone()))
         .collect();
-    let props = WriterProperties::builder()
+    let mut props = WriterProperties::builder()
         .set_compression(Compression::ZSTD(
             ZstdLevel::try_new(1).map_err(|e| e.to_string())?,
         ))
-        .set_key_value_metadata((!kv.is_empty()).then_some(kv))
-        .build();
+        .set_key_value_metadata((!kv.is_empty()).then_some(kv));
+    // Measured values rarely repeat, so a dictionary of them is built only to be thrown away
+    // (it took two thirds of the time to write a 180 000-row angle difference); labels and
+    // counts keep it.
+    for f in table.schema().fields() {
+        if matches!(f.data_type(), DataType::Float64 | DataType::Float32) {
+            props = props.set_column_dictionary_enabled(ColumnPath::from(f.name().as_str()), false);
+        }
+    }
+    let props = props.build();
     let mut w = ArrowWriter::try_new(file, table.schema().clone(), Some(props))
         .map_err(|e| e.to_string())?;
     for b in table.batches() {
@@ -173,10 +183,18 @@ pub fn write_results(
     results: &[(String, Table)],
 ) -> Result<Map<String, Value>, String> {
     std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    // The files are independent; one large table (a plotted series) would otherwise keep the
+    // small ones waiting.
+    let rows: Vec<Option<Vec<Value>>> = results
+        .par_iter()
+        .map(|(name, table)| {
+            write_parquet(&dir.join(result_file_name(name)), table)?;
+            Ok(table_rows_json(table))
+        })
+        .collect::<Result<_, String>>()?;
     let mut summary = Map::new();
-    for (name, table) in results {
-        write_parquet(&dir.join(result_file_name(name)), table)?;
-        if let Some(rows) = table_rows_json(table) {
+    for ((name, _), rows) in results.iter().zip(rows) {
+        if let Some(rows) = rows {
             summary.insert(name.clone(), Value::Array(rows));
         }
     }
@@ -187,4 +205,68 @@ pub fn write_results(
 pub fn write_json(path: &Path, value: &Value) -> Result<(), String> {
     let text = serde_json::to_string_pretty(value).map_err(|e| e.to_string())?;
     std::fs::write(path, text + "\n").map_err(|e| format!("{}: {e}", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+
+    use arrow::array::{ArrayRef, Float64Array, StringArray};
+    use arrow::datatypes::{Field, Schema};
+    use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+    use parquet::basic::Encoding;
+
+    use super::*;
+
+    fn table(rows: usize) -> Table {
+        let schema = Arc::new(Schema::new(vec![
+            Field::new("channel", DataType::Utf8, false),
+            Field::new("value", DataType::Float64, false),
+        ]));
+        let channel: ArrayRef = Arc::new(StringArray::from_iter_values(
+            (0..rows).map(|i| ["gyro_x", "gyro_y"][i % 2]),
+        ));
+        let value: ArrayRef = Arc::new(Float64Array::from_iter_values(
+            (0..rows).map(|i| (i as f64).sqrt()),
+        ));
+        Table::from_columns(schema, &[channel, value], 1000).unwrap()
+    }
+
+    #[test]
+    fn floats_are_written_plain_and_labels_with_a_dictionary() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("t.parquet");
+        let t = table(2500);
+        write_parquet(&path, &t).unwrap();
+        let reader = ParquetRecordBatchReaderBuilder::try_new(File::open(&path).unwrap()).unwrap();
+        let meta = reader.metadata().row_group(0).clone();
+        let back: Vec<_> = reader.build().unwrap().collect::<Result<_, _>>().unwrap();
+        let back = Table::new(t.schema().clone(), back).unwrap();
+        assert_eq!(
+            back.f64_values("value").unwrap(),
+            t.f64_values("value").unwrap()
+        );
+        let encodings = |c: usize| meta.column(c).encodings().collect::<Vec<_>>();
+        assert!(encodings(0).contains(&Encoding::RLE_DICTIONARY));
+        assert!(!encodings(1).contains(&Encoding::RLE_DICTIONARY));
+    }
+
+    #[test]
+    fn every_result_is_written_and_the_small_ones_summarised_under_their_names() {
+        let dir = tempfile::tempdir().unwrap();
+        let results: Vec<(String, Table)> = [("zeta", 3), ("alpha", 5), ("mid", 4)]
+            .into_iter()
+            .chain([("big", SUMMARY_MAX_ROWS + 1)])
+            .map(|(n, rows)| (n.to_owned(), table(rows)))
+            .collect();
+        let summary = write_results(dir.path(), &results).unwrap();
+        assert_eq!(summary.len(), 3, "the big table is only on disk");
+        for (name, t) in &results {
+            assert!(dir.path().join(result_file_name(name)).is_file(), "{name}");
+            if t.num_rows() <= SUMMARY_MAX_ROWS {
+                let rows = summary[name].as_array().unwrap();
+                assert_eq!(rows.len(), t.num_rows(), "{name}");
+            }
+        }
+    }
 }
