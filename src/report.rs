@@ -100,6 +100,9 @@ pub fn print_text(report: &RunReport) {
                 }
             }
         }
+        for n in &f.notes {
+            eprintln!("note: {n}");
+        }
         for w in &f.warnings {
             eprintln!("warning: {w}");
         }

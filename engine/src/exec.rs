@@ -22,6 +22,8 @@ pub struct RunOutput {
     /// Result tables by name (`id` or `id.port`), in pipeline order.
     pub results: Vec<(String, Table)>,
     pub warnings: Vec<String>,
+    /// What stages reported doing where the recipe left them a choice ([`ExecCtx::note`]).
+    pub notes: Vec<String>,
     staged: Vec<(PathBuf, PathBuf)>,
 }
 
@@ -84,6 +86,7 @@ pub fn execute_into(
 ) -> Result<RunOutput, RunError> {
     let n = p.stages.len();
     let warnings = Mutex::new(p.warnings.clone());
+    let notes = Mutex::new(Vec::new());
     let staged = Mutex::new(Vec::new());
     let result_files = Mutex::new(BTreeSet::new());
     let outputs: Vec<Mutex<Option<Vec<Table>>>> = (0..n).map(|_| Mutex::new(None)).collect();
@@ -127,6 +130,7 @@ pub fn execute_into(
                         demand: p.demand[i].clone(),
                         protected,
                         warnings: &warnings,
+                        notes: &notes,
                         staged: &staged,
                         result_dir,
                         result_files: &result_files,
@@ -158,6 +162,7 @@ pub fn execute_into(
     let mut out = RunOutput {
         results: Vec::new(),
         warnings: warnings.into_inner().expect("warnings lock"),
+        notes: notes.into_inner().expect("notes lock"),
         staged: staged.into_inner().expect("staged lock"),
     };
     result?;

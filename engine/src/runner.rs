@@ -55,6 +55,7 @@ pub struct FileOutcome {
     /// Result tables (small ones are also in `summary`), or the error text.
     pub outcome: Result<Vec<(String, Table)>, String>,
     pub warnings: Vec<String>,
+    pub notes: Vec<String>,
 }
 
 /// A finished run (for a batch: possibly with failed files).
@@ -137,6 +138,7 @@ pub fn run(
             "inputs": req.inputs.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
             "results": Value::Object(results),
             "warnings": output.warnings,
+            "notes": output.notes,
         });
         write_json(&staging.path.join("summary.json"), &summary).map_err(RunFailure::Failed)?;
         output
@@ -147,6 +149,7 @@ pub fn run(
             input: req.inputs.first().cloned(),
             outcome: Ok(std::mem::take(&mut output.results)),
             warnings: std::mem::take(&mut output.warnings),
+            notes: std::mem::take(&mut output.notes),
         }];
         return Ok(RunReport {
             summary,
@@ -191,11 +194,13 @@ pub fn run(
                             "error": Value::Null,
                             "results": Value::Object(results),
                             "warnings": output.warnings,
+                            "notes": output.notes,
                         });
                         let outcome = FileOutcome {
                             input: Some(input.clone()),
                             outcome: Ok(std::mem::take(&mut output.results)),
                             warnings: output.warnings.clone(),
+                            notes: output.notes.clone(),
                         };
                         (outcome, entry, Some(output))
                     }
@@ -211,6 +216,7 @@ pub fn run(
                             input: Some(input.clone()),
                             outcome: Err(e),
                             warnings: Vec::new(),
+                            notes: Vec::new(),
                         };
                         (outcome, entry, None)
                     }

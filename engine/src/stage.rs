@@ -83,6 +83,7 @@ pub struct ExecCtx<'a> {
     /// Files given as inputs of this run; no stage may write to them.
     pub protected: &'a [PathBuf],
     pub(crate) warnings: &'a Mutex<Vec<String>>,
+    pub(crate) notes: &'a Mutex<Vec<String>>,
     pub(crate) staged: &'a Mutex<Vec<(PathBuf, PathBuf)>>,
     /// The run's result directory (a staging directory renamed into place when the run
     /// succeeds); `None` outside a pipeline run.
@@ -91,10 +92,12 @@ pub struct ExecCtx<'a> {
     pub(crate) result_files: &'a Mutex<BTreeSet<String>>,
 }
 
-/// Where the warnings, staged files and result-file names of an [`ExecCtx`] are collected.
+/// Where the warnings, notes, staged files and result-file names of an [`ExecCtx`] are
+/// collected.
 #[derive(Debug, Default)]
 pub struct CtxSinks {
     warnings: Mutex<Vec<String>>,
+    notes: Mutex<Vec<String>>,
     staged: Mutex<Vec<(PathBuf, PathBuf)>>,
     result_files: Mutex<BTreeSet<String>>,
 }
@@ -103,6 +106,11 @@ impl CtxSinks {
     /// The warnings recorded so far.
     pub fn warnings(&self) -> Vec<String> {
         self.warnings.lock().expect("warnings lock").clone()
+    }
+
+    /// The notes recorded so far.
+    pub fn notes(&self) -> Vec<String> {
+        self.notes.lock().expect("notes lock").clone()
     }
 
     /// Files staged so far as (temporary path, target).
@@ -126,6 +134,7 @@ impl<'a> ExecCtx<'a> {
             demand,
             protected,
             warnings: &sinks.warnings,
+            notes: &sinks.notes,
             staged: &sinks.staged,
             result_dir: None,
             result_files: &sinks.result_files,
@@ -141,10 +150,19 @@ impl<'a> ExecCtx<'a> {
 }
 
 impl ExecCtx<'_> {
-    /// Records a warning for the run report.
+    /// Records a warning for the run report: something the user should look at (data
+    /// dropped, a value not drawn, a fit that may not mean what it seems).
     pub fn warn(&self, message: impl Into<String>) {
         let msg = format!("{}: {}", self.stage_id, message.into());
         self.warnings.lock().expect("warnings lock").push(msg);
+    }
+
+    /// Records a note for the run report: what the stage did where the recipe left it a
+    /// choice (the revolutions a spectrum used, rows a fit left out by design). Notes are
+    /// reported apart from warnings, so that a warning keeps meaning that something is off.
+    pub fn note(&self, message: impl Into<String>) {
+        let msg = format!("{}: {}", self.stage_id, message.into());
+        self.notes.lock().expect("notes lock").push(msg);
     }
 
     /// The columns demanded of all output ports together (`None` = all).

@@ -147,6 +147,20 @@ fn forty_minute_run_recovers_delay_harmonics_and_arw() {
             n_err[g]
         );
     }
+    // What the recipe chose is a note; a warning is kept for what the data lost (the rest and
+    // spin-up rows `revolution` drops), so a clean run's warnings are few and meaningful.
+    let (notes, warnings) = (o.out.notes.join("\n"), o.out.warnings.join("\n"));
+    for note in ["spectrum: spectrum of revolutions", "detrend: "] {
+        assert!(
+            notes.contains(note),
+            "`{note}` not among the notes:\n{notes}"
+        );
+    }
+    assert!(
+        !warnings.contains("spectrum:") && !warnings.contains("detrend:"),
+        "{warnings}"
+    );
+    assert!(warnings.contains("revolution: "), "{warnings}");
 }
 
 /// Mean, standard error of the mean and scatter of `v`.

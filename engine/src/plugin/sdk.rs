@@ -355,7 +355,9 @@ unsafe extern "C" fn run_stage(
         );
         let result = stage.run(&tables, &ctx);
         drop(tables);
-        for w in sinks.warnings() {
+        // ABI v1 carries warnings only: a plugin's notes reach the report as warnings rather
+        // than not at all.
+        for w in sinks.warnings().into_iter().chain(sinks.notes()) {
             // SAFETY: the callback copies the borrowed text.
             unsafe { (host.warn)(host.host, RawStr::new(&w)) };
         }

@@ -343,7 +343,9 @@ impl Plot {
     }
 
     /// Reads every layer's columns and cuts them into panels.
-    fn figure(&self, inputs: &[Table]) -> Result<(Figure, Vec<String>), StageError> {
+    /// The figure, with the warnings and the notes about what it leaves out.
+    #[allow(clippy::type_complexity)]
+    fn figure(&self, inputs: &[Table]) -> Result<(Figure, Vec<String>, Vec<String>), StageError> {
         let p = &self.params;
         let mut data = Vec::with_capacity(p.layers.len());
         for l in &p.layers {
@@ -395,6 +397,7 @@ impl Plot {
             y_unit.as_deref(),
         );
         let mut warnings = Vec::new();
+        let mut notes = Vec::new();
         let mut layers = Vec::with_capacity(p.layers.len());
         for (i, l) in p.layers.iter().enumerate() {
             let drawn: usize = panels.iter().map(|pa| pa.series[i].len()).sum();
@@ -407,7 +410,14 @@ impl Plot {
                 }),
             };
             let d = dropped[i];
-            if d.off_log_axis > 0 {
+            if d.considered > 0 && d.zero == d.considered {
+                // A term that a fit set to zero (a bound of a non-negative fit): nothing is
+                // wrong, there is just no line to draw on a log axis.
+                notes.push(format!(
+                    "{}: layer {i} (`{}`) is 0 at all {} points and is not drawn on the log axis",
+                    p.file, l.y, d.considered
+                ));
+            } else if d.off_log_axis > 0 {
                 warnings.push(format!(
                     "{}: layer {i} (`{}`): {} of {} values are <= 0 and not drawn on the log axis{}",
                     p.file,
@@ -443,7 +453,7 @@ impl Plot {
         if fig.points() == 0 {
             warnings.push(format!("{}: there is no data to plot", p.file));
         }
-        Ok((fig, warnings))
+        Ok((fig, warnings, notes))
     }
 }
 
@@ -454,6 +464,8 @@ struct Dropped {
     considered: usize,
     not_finite: usize,
     off_log_axis: usize,
+    /// Rows off the log axis because a value on it is exactly 0.
+    zero: usize,
 }
 
 /// One layer's columns as plain vectors; nulls read as NaN.
@@ -545,6 +557,9 @@ impl LayerData {
             }
             if (log_x && x <= 0.0) || (log_y && y <= 0.0) {
                 dropped.off_log_axis += 1;
+                if (log_x && x == 0.0) || (log_y && y == 0.0) {
+                    dropped.zero += 1;
+                }
                 continue;
             }
             s.x.push(x);
@@ -618,9 +633,12 @@ impl Stage for Plot {
     }
 
     fn run(&self, inputs: &[Table], ctx: &ExecCtx) -> Result<Vec<Table>, StageError> {
-        let (fig, warnings) = self.figure(inputs)?;
+        let (fig, warnings, notes) = self.figure(inputs)?;
         for w in warnings {
             ctx.warn(w);
+        }
+        for n in notes {
+            ctx.note(n);
         }
         let mut files = Vec::new();
         for format in &self.params.formats {

@@ -289,6 +289,7 @@ layers = [
 struct Drawn {
     output: Table,
     warnings: Vec<String>,
+    notes: Vec<String>,
     svg: String,
     png: Vec<u8>,
 }
@@ -322,6 +323,7 @@ fn draw(params: &str, inputs: &[Table], dir: &Path) -> Result<Drawn, String> {
     Ok(Drawn {
         output,
         warnings,
+        notes: sinks.notes(),
         svg,
         png,
     })
@@ -389,14 +391,20 @@ fn allan_plot_has_a_panel_per_channel_log_labels_and_skips_zero_terms() {
         1,
         "one legend for all panels"
     );
-    // K and R are all zero: not drawable on a log axis, counted, and not in the legend.
+    // K and R are all zero (not fitted): not drawable on a log axis, not in the legend, and
+    // a note rather than a warning, since nothing is wrong.
     assert_eq!(count(&texts, "K rate random walk"), 0);
     let k = d
-        .warnings
+        .notes
         .iter()
         .find(|w| w.contains("`adev_K`"))
-        .expect("warning");
-    assert!(k.contains("36 of 36 values are <= 0"), "{k}");
+        .expect("note");
+    assert!(k.contains("is 0 at all 36 points"), "{k}");
+    assert!(
+        d.warnings.iter().all(|w| !w.contains("adev_K")),
+        "{:?}",
+        d.warnings
+    );
     let points = d.output.column("points").unwrap();
     let points = points.as_any().downcast_ref::<UInt64Array>().unwrap();
     assert_eq!(
@@ -458,6 +466,33 @@ fn empty_data_draws_an_empty_panel_with_a_note() {
         "{:?}",
         d.warnings
     );
+}
+
+#[test]
+fn values_off_a_log_axis_are_a_warning_unless_the_whole_layer_is_zero() {
+    let dir = tempfile::tempdir().unwrap();
+    let t = table(
+        vec![
+            field("time", DataType::Float64, Some("s")),
+            field("before", DataType::Float64, Some("arcsec")),
+            field("after", DataType::Float64, Some("arcsec")),
+        ],
+        &[
+            f64s([1.0, 2.0, 3.0, 4.0]),
+            f64s([1.0, 0.0, -2.0, 3.0]),
+            f64s([0.0; 4]),
+        ],
+    );
+    let params = SYNC_PLOT.replace("columns = 1", "columns = 1\nlog_y = true");
+    let d = draw(&params, &[t], dir.path()).unwrap();
+    let w = d.warnings.join("\n");
+    assert!(
+        w.contains("`before`): 2 of 4 values are <= 0 and not drawn on the log axis"),
+        "a zero among other values is a warning: {w}"
+    );
+    assert!(!w.contains("`after`"), "{w}");
+    let n = d.notes.join("\n");
+    assert!(n.contains("`after`) is 0 at all 4 points"), "{n}");
 }
 
 #[test]

@@ -363,7 +363,7 @@ impl Stage for Detrend {
             })?;
             let layout = block_layout(&index, len);
             if layout.dropped_rows > 0 {
-                ctx.warn(format!(
+                ctx.note(format!(
                     "{} rows after the last complete block are detrended but not fitted",
                     layout.dropped_rows
                 ));
@@ -379,7 +379,7 @@ impl Stage for Detrend {
             let blocks = revolution_blocks(rev, n);
             let fitted_rows: usize = blocks.iter().map(|b| row_count(b)).sum();
             if fitted_rows < time.len() {
-                ctx.warn(format!(
+                ctx.note(format!(
                     "{} rows outside complete blocks of {n} revolutions are detrended but not fitted",
                     time.len() - fitted_rows
                 ));
@@ -586,7 +586,7 @@ mod tests {
         // 20000 rows = 333 blocks of 60 and 20 left over.
         assert_eq!(
             warnings,
-            vec!["s: 20 rows after the last complete block are detrended but not fitted"]
+            vec!["note: s: 20 rows after the last complete block are detrended but not fitted"]
         );
         // Block means of p are the block-smoothed polynomial p + var p2 / 2 + mu4 p4 / 24
         // (a degree-5 polynomial again, which the fit recovers exactly); var of 60 samples

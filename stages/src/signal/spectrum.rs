@@ -34,6 +34,16 @@ pub enum Rule {
     EveryRevolution,
 }
 
+impl Rule {
+    /// The name a recipe gives the rule (`rule = "..."`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Concatenated => "concatenated",
+            Self::EveryRevolution => "every_revolution",
+        }
+    }
+}
+
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SpectrumParams {
@@ -236,13 +246,13 @@ impl Stage for Spectrum {
             let s = s?;
             out.push(c, &s, f0, self.select(&s));
         }
-        ctx.warn(format!(
-            "spectrum of revolutions {}..{} ({} of {}), rule {:?}",
+        ctx.note(format!(
+            "spectrum of revolutions {}..{} ({} of {}), rule `{}`",
             rows.revolutions[window.start].index,
             rows.revolutions[window.end - 1].index,
             revs.len(),
             rows.revolutions.len(),
-            p.rule
+            p.rule.name()
         ));
         Ok(vec![out.table(unit.as_deref(), ctx.batch_rows)?])
     }
@@ -419,5 +429,22 @@ impl Output {
             &columns,
             batch_rows,
         )?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Rule;
+
+    #[test]
+    fn a_rule_is_named_as_a_recipe_spells_it() {
+        #[derive(serde::Deserialize)]
+        struct P {
+            rule: Rule,
+        }
+        for rule in [Rule::Concatenated, Rule::EveryRevolution] {
+            let p: P = toml::from_str(&format!("rule = \"{}\"", rule.name())).unwrap();
+            assert_eq!(p.rule, rule);
+        }
     }
 }

@@ -4,7 +4,8 @@ use arrow::datatypes::SchemaRef;
 use sagnac_engine::stage::CtxSinks;
 use sagnac_engine::{CreateCtx, ExecCtx, StageFactory, StageParams, Table, TypedFactory};
 
-/// Runs a stage from its factory on `inputs`; returns the outputs and the warnings.
+/// Runs a stage from its factory on `inputs`; returns the outputs and the warnings, then the
+/// notes prefixed `note: `.
 pub fn run_stage<P: serde::de::DeserializeOwned + 'static>(
     factory: &TypedFactory<P>,
     params: &str,
@@ -34,5 +35,6 @@ pub fn run_stage<P: serde::de::DeserializeOwned + 'static>(
     }
     let mut warnings = plan.warnings;
     warnings.extend(sinks.warnings());
+    warnings.extend(sinks.notes().into_iter().map(|n| format!("note: {n}")));
     Ok((out, warnings))
 }
