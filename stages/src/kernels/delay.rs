@@ -512,10 +512,16 @@ pub fn informative_highpassed<const M: usize>(
         .collect();
     let limits: [f64; M] =
         std::array::from_fn(|c| NEGLIGIBLE * largest.iter().fold(0.0f64, |a, m| a.max(m[c])));
+    // A stretch whose largest magnitudes are all within the limits marks no row (a row marks
+    // only above its series' limit), so only the others are filtered again: in a record at
+    // constant rate these are the few around its rate changes.
     let marked: Vec<Vec<usize>> = (0..stretches)
         .into_par_iter()
         .map_init(scratch, |buf, b| {
             let mut rows = Vec::new();
+            if (0..M).all(|c| largest[b][c] <= limits[c]) {
+                return rows;
+            }
             filtered(b, buf, &mut |k0, v| {
                 rows.extend(
                     (0..v[0].len())
