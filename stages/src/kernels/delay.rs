@@ -125,6 +125,17 @@ pub fn angle_difference(
     gaps
 }
 
+/// The [`angle_difference`] at row `k` against another table angle `other` (the compensated
+/// one), from `d_k` against `table`, for a record without gaps. There each `d_k` telescopes to
+/// the sum of the gyro increments less `table_k - table_0`, so the two differ by
+/// `(table_k - other_k) - (table_0 - other_0)`, and no second pass over the increments is
+/// needed. Each inner difference is of two nearly equal angles, so it is exact.
+#[inline]
+pub fn difference_against(d_k: f64, table: (f64, f64), other: (f64, f64)) -> f64 {
+    let ((table_0, table_k), (other_0, other_k)) = (table, other);
+    d_k + ((table_k - other_k) - (table_0 - other_0))
+}
+
 /// The delay regressor: the table rate less the rate changes over lost intervals.
 ///
 /// Each present row contributes `tau (thetadot(t_k) - thetadot(t_k - dt))` to `d`; over a lost
@@ -1363,6 +1374,45 @@ mod tests {
         assert_eq!(rows, want);
         assert!(informative_rows(&[&[0.0; 5]], 2).is_empty());
         assert_eq!(widened_runs(&want, 5, n), vec![(275, 335), (965, 1000)]);
+    }
+
+    #[test]
+    fn the_difference_against_another_angle_is_that_of_summing_the_increments_again() {
+        let mut rng = ChaCha8Rng::seed_from_u64(17);
+        let n = 100_000;
+        let dt = 0.005;
+        let time: Vec<f64> = (1..=n).map(|k| k as f64 * dt).collect();
+        // A spin-up to 60 deg/s with encoder-like noise; the gyro increments follow it with a
+        // scale error and noise; the other angle is the table shifted by 1 ms of its rate.
+        let rate = |t: f64| 60.0 * (t / 20.0).min(1.0);
+        let mut table = vec![0.0; n];
+        for k in 1..n {
+            table[k] = table[k - 1] + rate(time[k]) * dt + 1e-5 * (rng.random::<f64>() - 0.5);
+        }
+        let inc: Vec<f64> = time
+            .iter()
+            .map(|&t| (1.0 + 3e-6) * rate(t) * dt + 1e-4 * (rng.random::<f64>() - 0.5))
+            .collect();
+        let local: Vec<f64> = time.iter().map(|&t| rate(t)).collect();
+        let other: Vec<f64> = table
+            .iter()
+            .zip(&local)
+            .map(|(a, r)| a + r * 1e-3)
+            .collect();
+        let (mut d, mut want) = (Vec::new(), Vec::new());
+        assert_eq!(angle_difference(&time, &inc, &table, &local, dt, &mut d), 0);
+        angle_difference(&time, &inc, &other, &local, dt, &mut want);
+        // Summing the increments again rounds each table increment, a difference of angles
+        // up to the last one, by at most half an ulp of that angle.
+        let bound = n as f64 * 0.5 * f64::EPSILON * other[n - 1].abs();
+        for k in 0..n {
+            let got = difference_against(d[k], (table[0], table[k]), (other[0], other[k]));
+            assert!(
+                (got - want[k]).abs() <= bound,
+                "row {k}: {got} vs {}",
+                want[k]
+            );
+        }
     }
 
     #[test]

@@ -32,7 +32,7 @@ use crate::columns::{numeric_columns, unit_in};
 use crate::kernels::angle::unwrap;
 use crate::kernels::delay::{
     RATE_HALF_WINDOW_S, angle_difference, central_rate, compensate, delay_fit_options,
-    delay_regressor, estimate_delay, fixed_delay, rate_change_rms, rate_noise,
+    delay_regressor, difference_against, estimate_delay, fixed_delay, rate_change_rms, rate_noise,
 };
 use crate::kernels::scan::{first_non_finite, first_not_increasing};
 use crate::kernels::simulate::{DEG, EARTH_RATE_RAD_S};
@@ -600,17 +600,31 @@ impl Stage for SyncStage {
                 "{gaps} gaps in time (lost rows): each lost row's gyro angle is bridged with the turntable's"
             ));
         }
+        // Without gaps `d` telescopes (`d_k = sum of the gyro increments - (table_k - table_0)`),
+        // so the difference after compensation follows from it and the gyro increments can go
+        // now, their buffer serving the compensated angle; across gaps the bridging depends on
+        // the table angle, and the difference after is summed afresh from them.
+        let inc = if gaps > 0 {
+            Some(inc)
+        } else {
+            drop(inc);
+            None
+        };
 
         let fit_err = |e: crate::kernels::robust_ls::FitError| {
             StageError::data(format!("the delay fit failed: {e}"))
         };
-        let mut regressor = Vec::new();
-        delay_regressor(&time, &rate, dt, &mut regressor);
+        // With no gap the regressor is the rate itself (no rate change was lost, so
+        // `delay_regressor` would subtract 0 at every row): no copy of it is made.
+        let mut with_gaps = Vec::new();
+        if gaps > 0 {
+            delay_regressor(&time, &rate, dt, &mut with_gaps);
+        }
+        let regressor: &[f64] = if gaps > 0 { &with_gaps } else { &rate };
         let (rate_change, noise) = rayon::join(
-            || rate_change_rms(&time, &table, &regressor),
+            || rate_change_rms(&time, &table, regressor),
             || rate_noise(&rate, half_rows),
         );
-        drop(rate);
         let rate_change = rate_change.map_err(fit_err)?;
         let observable = rate_change >= p.min_rate_change_deg_s.max(10.0 * noise);
         let opts = delay_fit_options(r.fs);
@@ -625,7 +639,7 @@ impl Stage for SyncStage {
                     &time,
                     &d,
                     &table,
-                    &regressor,
+                    regressor,
                     &local_rate,
                     dt,
                     r.quantum_deg,
@@ -661,7 +675,8 @@ impl Stage for SyncStage {
         if estimated && !fit.fit.converged {
             ctx.warn("the robust delay fit did not converge in its iteration limit");
         }
-        drop(regressor);
+        drop(with_gaps);
+        drop(rate);
         let applied = fit.delay_s;
         let mut compensated = Vec::new();
         compensate(&time, &table, &local_rate, applied, &mut compensated);
@@ -712,26 +727,40 @@ impl Stage for SyncStage {
 
         // Before / after: d with the fitted linear terms and the mean removed.
         let mut d_after = Vec::new();
-        angle_difference(&time, &inc, compensated, &local_rate, dt, &mut d_after);
+        if let Some(inc) = &inc {
+            angle_difference(&time, inc, compensated, &local_rate, dt, &mut d_after);
+        }
+        let after_at = |k: usize| {
+            if inc.is_some() {
+                d_after[k]
+            } else {
+                difference_against(d[k], (table[0], table[k]), (compensated[0], compensated[k]))
+            }
+        };
         let linear =
             |k: usize| fit.kappa * (table[k] - table[0]) + fit.bias_deg_s * (time[k] - time[0]);
-        // The mean over every row, the values only on the plotted ones.
         let step = (r.fs / 10.0).round().max(1.0) as usize;
-        let centred = |v: &[f64]| -> ArrayRef {
-            let mean = (0..n).map(|k| v[k] - linear(k)).sum::<f64>() / n as f64;
-            f64_array(
-                (0..n)
-                    .step_by(step)
-                    .map(|k| (v[k] - linear(k) - mean) * to_arcsec)
-                    .collect(),
-            )
-        };
-        let (before, after) = rayon::join(|| centred(&d), || centred(&d_after));
+        let (before, after) = rayon::join(
+            || centred(n, step, |k| d[k] - linear(k), to_arcsec),
+            || centred(n, step, |k| after_at(k) - linear(k), to_arcsec),
+        );
         let pick = |v: &[f64]| f64_array(v.iter().step_by(step).copied().collect());
         let diff_cols: Vec<ArrayRef> = vec![pick(&time), before, after];
         let difference = Table::from_columns(difference_schema(), &diff_cols, ctx.batch_rows)?;
         Ok(vec![main, delay, difference])
     }
+}
+
+/// `value` less its mean over rows `0..n`, times `scale`, on every `step`-th row (a generic,
+/// so that `value` is inlined into both loops).
+fn centred(n: usize, step: usize, value: impl Fn(usize) -> f64, scale: f64) -> ArrayRef {
+    let mean = (0..n).map(&value).sum::<f64>() / n as f64;
+    f64_array(
+        (0..n)
+            .step_by(step)
+            .map(|k| (value(k) - mean) * scale)
+            .collect(),
+    )
 }
 
 /// `v *= factor`, skipped for the common factor 1.
