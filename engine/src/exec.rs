@@ -1,5 +1,6 @@
 //! Runs a planned pipeline on the current rayon pool: stages of equal depth (independent
-//! branches) run concurrently; a table is dropped as soon as its last consumer has run.
+//! branches) run concurrently; a table carries on only the columns read downstream, and is
+//! dropped as soon as its last consumer has run.
 
 use std::collections::BTreeSet;
 use std::panic::{AssertUnwindSafe, catch_unwind};
@@ -137,7 +138,7 @@ pub fn execute_into(
                     };
                     progress.stage_started(&st.id);
                     let start = std::time::Instant::now();
-                    let out = run_stage(st, &inputs, &ctx)?;
+                    let out = only_demanded(run_stage(st, &inputs, &ctx)?, &p.demand[i]);
                     progress.stage_finished(&st.id, start.elapsed().as_secs_f64());
                     *outputs[i].lock().expect("outputs lock") = Some(out);
                     Ok(())
@@ -201,6 +202,27 @@ fn run_stage(st: &PlannedStage, inputs: &[Table], ctx: &ExecCtx) -> Result<Vec<T
         }
     };
     conform_to_plan(st, &ctx.demand, tables)
+}
+
+/// Each output without the columns no consumer reads (results keep all of theirs). A column
+/// a stage hands on untouched would otherwise keep its buffer alive for as long as the table
+/// that carries it, however far downstream, so that its memory could not serve the columns
+/// later stages make.
+fn only_demanded(tables: Vec<Table>, demand: &[Option<BTreeSet<String>>]) -> Vec<Table> {
+    tables
+        .into_iter()
+        .zip(demand)
+        .map(|(t, d)| {
+            let Some(d) = d else { return t };
+            let keep: Vec<usize> = (0..t.schema().fields().len())
+                .filter(|&k| d.contains(t.schema().field(k).name()))
+                .collect();
+            if keep.len() == t.schema().fields().len() {
+                return t;
+            }
+            t.project(&keep)
+        })
+        .collect()
 }
 
 /// Checks a stage's outputs against its plan and gives them the planned field metadata (so
@@ -342,6 +364,9 @@ mod tests {
     }
     #[derive(Deserialize)]
     #[serde(deny_unknown_fields)]
+    struct EmptyParams {}
+    #[derive(Deserialize)]
+    #[serde(deny_unknown_fields)]
     struct AddParams {
         #[serde(default)]
         lie: bool,
@@ -394,6 +419,59 @@ mod tests {
         }
     }
 
+    /// Source of two columns, `x` and `y`.
+    #[derive(Debug)]
+    struct Pair;
+    /// Reads `x` and reports (as a warning) the columns its input has.
+    #[derive(Debug)]
+    struct Look;
+
+    fn pair_schema() -> SchemaRef {
+        Arc::new(Schema::new(vec![
+            Field::new("x", DataType::Float64, false),
+            Field::new("y", DataType::Float64, false),
+        ]))
+    }
+
+    impl Stage for Pair {
+        fn plan(&self, _: &[SchemaRef]) -> Result<StagePlan, crate::PlanError> {
+            Ok(StagePlan::new(vec![pair_schema()]))
+        }
+        fn run(&self, _: &[Table], ctx: &ExecCtx) -> Result<Vec<Table>, crate::StageError> {
+            let cols = [f64_array(vec![1.0, 2.0]), f64_array(vec![3.0, 4.0])];
+            Ok(vec![Table::from_columns(
+                pair_schema(),
+                &cols,
+                ctx.batch_rows,
+            )?])
+        }
+    }
+
+    impl Stage for Look {
+        fn plan(&self, _: &[SchemaRef]) -> Result<StagePlan, crate::PlanError> {
+            Ok(
+                StagePlan::new(vec![schema("x")]).needs(vec![Needs::Columns {
+                    columns: vec!["x".into()],
+                    passthrough: false,
+                }]),
+            )
+        }
+        fn run(&self, inputs: &[Table], ctx: &ExecCtx) -> Result<Vec<Table>, crate::StageError> {
+            let names: Vec<&str> = inputs[0]
+                .schema()
+                .fields()
+                .iter()
+                .map(|f| f.name().as_str())
+                .collect();
+            ctx.warn(names.join(","));
+            Ok(vec![Table::from_columns(
+                schema("x"),
+                &[inputs[0].column("x")?],
+                ctx.batch_rows,
+            )?])
+        }
+    }
+
     fn doc(kind: &str, params: Vec<ParamDoc>, inputs: usize) -> StageDoc {
         StageDoc {
             kind: kind.into(),
@@ -413,6 +491,16 @@ mod tests {
         r.register(TypedFactory::new(
             doc("count", vec![ParamDoc::required("n", "integer", "")], 0),
             |p: CountParams, _: &CreateCtx| Ok(Box::new(Count { n: p.n }) as Box<dyn Stage>),
+        ))
+        .unwrap();
+        r.register(TypedFactory::new(
+            doc("pair", vec![], 0),
+            |_: EmptyParams, _: &CreateCtx| Ok(Box::new(Pair) as Box<dyn Stage>),
+        ))
+        .unwrap();
+        r.register(TypedFactory::new(
+            doc("look", vec![], 1),
+            |_: EmptyParams, _: &CreateCtx| Ok(Box::new(Look) as Box<dyn Stage>),
         ))
         .unwrap();
         let running = Arc::new(AtomicUsize::new(0));
@@ -474,6 +562,24 @@ mod tests {
         assert_eq!(peak, 2, "a and b should overlap on two threads");
         let (_, peak) = run(BRANCHES, 1);
         assert_eq!(peak, 1);
+    }
+
+    #[test]
+    fn a_table_goes_on_with_only_the_columns_read_downstream_unless_it_is_a_result() {
+        let text = "version = 1\n[stages.src]\ntype = \"pair\"\n\
+            [stages.look]\ntype = \"look\"\ninputs = [\"src\"]\n";
+        let (out, _) = run(text, 1);
+        assert_eq!(out.unwrap().warnings, ["look: x"], "`y` is read by no one");
+        let kept = format!("{text}[results]\nkeep = [\"src\", \"look\"]\n");
+        let (out, _) = run(&kept, 1);
+        let out = out.unwrap();
+        assert_eq!(out.warnings, ["look: x,y"]);
+        let src = &out.results.iter().find(|(n, _)| n == "src").unwrap().1;
+        assert_eq!(
+            src.f64_values("y").unwrap(),
+            [3.0, 4.0],
+            "a result keeps every column"
+        );
     }
 
     #[test]

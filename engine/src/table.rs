@@ -166,6 +166,33 @@ impl Table {
         Self::new(schema, self.batches.clone())
     }
 
+    /// The columns at `indices` (in that order), sharing their buffers.
+    ///
+    /// # Panics
+    /// If an index is out of range.
+    #[must_use]
+    pub fn project(&self, indices: &[usize]) -> Self {
+        let schema = Arc::new(
+            self.schema
+                .project(indices)
+                .expect("indices within the schema"),
+        );
+        let batches = self
+            .batches
+            .iter()
+            .map(|b| {
+                let columns = indices.iter().map(|&k| b.column(k).clone()).collect();
+                RecordBatch::try_new_with_options(
+                    schema.clone(),
+                    columns,
+                    &arrow::array::RecordBatchOptions::new().with_row_count(Some(b.num_rows())),
+                )
+                .expect("the columns of a valid batch")
+            })
+            .collect();
+        Self { schema, batches }
+    }
+
     /// Concatenates all batches into one.
     pub fn to_batch(&self) -> Result<RecordBatch, ArrowError> {
         arrow::compute::concat_batches(&self.schema, &self.batches)
@@ -195,6 +222,33 @@ mod tests {
     use super::*;
     use arrow::array::Int64Array;
     use arrow::datatypes::{Field, Schema};
+
+    #[test]
+    fn a_projection_shares_the_buffers_and_keeps_the_batches() {
+        let schema = Arc::new(Schema::new(vec![
+            Field::new("a", DataType::Float64, false),
+            Field::new("b", DataType::Float64, false),
+            Field::new("c", DataType::Float64, false),
+        ]));
+        let cols: Vec<ArrayRef> = (0..3)
+            .map(|c| f64_array((0..10).map(|i| f64::from(c * 100 + i)).collect()))
+            .collect();
+        let t = Table::from_columns(schema, &cols, 4).unwrap();
+        let p = t.project(&[2, 0]);
+        let names: Vec<&str> = p
+            .schema()
+            .fields()
+            .iter()
+            .map(|f| f.name().as_str())
+            .collect();
+        assert_eq!(names, ["c", "a"]);
+        assert_eq!(p.batches().len(), 3);
+        assert_eq!(p.f64_values("c").unwrap(), t.f64_values("c").unwrap());
+        let ptr = |t: &Table, k: usize| t.batches()[1].column(k).to_data().buffers()[0].as_ptr();
+        assert_eq!(ptr(&p, 0), ptr(&t, 2));
+        let none = t.project(&[]);
+        assert_eq!(none.num_rows(), 10, "rows are kept without columns");
+    }
 
     #[test]
     fn f64_chunks_are_the_chunks_converted() {
