@@ -394,14 +394,17 @@ mod tests {
         }
     }
 
+    /// The plan of a stage that reads `x` and makes `x`.
+    fn reads_x() -> StagePlan {
+        StagePlan::new(vec![schema("x")]).needs(vec![Needs::Columns {
+            columns: vec!["x".into()],
+            passthrough: false,
+        }])
+    }
+
     impl Stage for AddOne {
         fn plan(&self, _: &[SchemaRef]) -> Result<StagePlan, crate::PlanError> {
-            Ok(
-                StagePlan::new(vec![schema("x")]).needs(vec![Needs::Columns {
-                    columns: vec!["x".into()],
-                    passthrough: false,
-                }]),
-            )
+            Ok(reads_x())
         }
         fn run(&self, inputs: &[Table], ctx: &ExecCtx) -> Result<Vec<Table>, crate::StageError> {
             let now = self.running.fetch_add(1, Ordering::SeqCst) + 1;
@@ -449,12 +452,7 @@ mod tests {
 
     impl Stage for Look {
         fn plan(&self, _: &[SchemaRef]) -> Result<StagePlan, crate::PlanError> {
-            Ok(
-                StagePlan::new(vec![schema("x")]).needs(vec![Needs::Columns {
-                    columns: vec!["x".into()],
-                    passthrough: false,
-                }]),
-            )
+            Ok(reads_x())
         }
         fn run(&self, inputs: &[Table], ctx: &ExecCtx) -> Result<Vec<Table>, crate::StageError> {
             let names: Vec<&str> = inputs[0]
