@@ -161,6 +161,10 @@ fn forty_minute_run_recovers_delay_harmonics_and_arw() {
         "{warnings}"
     );
     assert!(warnings.contains("revolution: "), "{warnings}");
+    assert!(
+        !warnings.contains(" 1 whole revolutions"),
+        "singular: {warnings}"
+    );
 }
 
 /// Mean, standard error of the mean and scatter of `v`.

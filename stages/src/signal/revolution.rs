@@ -208,8 +208,13 @@ impl Stage for RevolutionStage {
         }
         report(&cut, ctx, &self.params);
         if unsteady > 0 {
+            let (what, were) = if unsteady == 1 {
+                ("whole revolution was", "it was")
+            } else {
+                ("whole revolutions were", "they were")
+            };
             ctx.warn(format!(
-                "{unsteady} whole revolutions were more than {} % off the median rate (spin-up, slow-down) and were treated as incomplete",
+                "{unsteady} {what} more than {} % off the median rate (spin-up, slow-down); {were} treated as incomplete",
                 100.0 * self.params.rate_tolerance
             ));
         }
