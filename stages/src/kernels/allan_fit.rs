@@ -51,8 +51,10 @@
 
 #![allow(clippy::trivially_copy_pass_by_ref)]
 
-use nalgebra::{DMatrix, DVector};
 use std::fmt;
+use std::sync::{Arc, Mutex, PoisonError};
+
+use nalgebra::{DMatrix, DVector};
 
 /// Exponents of tau for the five model terms `A_-2 .. A_2`.
 pub const POWERS: [i32; 5] = [-2, -1, 0, 1, 2];
@@ -893,9 +895,76 @@ fn iterate_fit(
     })
 }
 
+/// Spectral covariance models already built, by the fit points they serve. The model depends
+/// only on the averaging factors, the series length and `tau0`, not on the data, so channels
+/// fitted at the same points share one: it is most of a fit's work (11 of 14 ms per channel
+/// of a 5 h rate-biased record).
+#[derive(Default)]
+pub struct SpectralCache {
+    built: Mutex<Vec<(SpectralKey, Arc<SpectralCov>)>>,
+}
+
+#[derive(PartialEq)]
+struct SpectralKey {
+    ms: Vec<usize>,
+    n_samples: usize,
+    tau0_bits: u64,
+}
+
+impl fmt::Debug for SpectralCache {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let built = self.built.lock().map_or(0, |b| b.len());
+        f.debug_struct("SpectralCache")
+            .field("models", &built)
+            .finish()
+    }
+}
+
+impl SpectralCache {
+    /// The model for these points, built on first use. Callers that ask for the same points at
+    /// once wait for the one that builds it (they could do nothing else).
+    fn get(&self, ms: &[usize], n_samples: usize, tau0: f64) -> Arc<SpectralCov> {
+        let key = SpectralKey {
+            ms: ms.to_vec(),
+            n_samples,
+            tau0_bits: tau0.to_bits(),
+        };
+        // The critical section cannot panic part-way; a poisoned cache is still consistent.
+        let mut built = self.built.lock().unwrap_or_else(PoisonError::into_inner);
+        if let Some((_, spec)) = built.iter().find(|(k, _)| *k == key) {
+            return spec.clone();
+        }
+        let spec = Arc::new(SpectralCov::new(ms, n_samples, tau0));
+        built.push((key, spec.clone()));
+        spec
+    }
+}
+
 /// Fit the 5-term Allan model. `taus = ms * tau0` (s), `avar` in (rate unit)^2, `n_samples` is
 /// the length of the rate series the Allan variances were computed from.
 pub fn fit_allan(
+    taus: &[f64],
+    ms: &[usize],
+    avar: &[f64],
+    n_samples: usize,
+    tau0: f64,
+    opts: &FitOptions,
+) -> Result<AllanFit, FitError> {
+    fit_allan_cached(
+        &SpectralCache::default(),
+        taus,
+        ms,
+        avar,
+        n_samples,
+        tau0,
+        opts,
+    )
+}
+
+/// [`fit_allan`] with the spectral covariance model taken from (or added to) `cache`: the
+/// same result, without building the model again for channels fitted at the same points.
+pub fn fit_allan_cached(
+    cache: &SpectralCache,
     taus: &[f64],
     ms: &[usize],
     avar: &[f64],
@@ -925,7 +994,8 @@ pub fn fit_allan(
     let m: Vec<usize> = idx.iter().map(|&i| ms[i]).collect();
     let y: Vec<f64> = idx.iter().map(|&i| avar[i]).collect();
     let n = t.len();
-    let spec = SpectralCov::new(&m, n_samples, tau0);
+    let spec = cache.get(&m, n_samples, tau0);
+    let spec = &*spec;
     let mut allowed: [bool; 5] = std::array::from_fn(|j| opts.terms[j] || opts.fixed[j].is_some());
 
     // Robust first pass: Lv et al. weights (N/m - 1)/sigma_hat^4 (biased, only a start).
@@ -947,7 +1017,7 @@ pub fn fit_allan(
     let mut pruned = [false; 5];
     let mut iterations = 1;
     loop {
-        let cv = iterate_fit(&spec, &t, &y, &start, &allowed, opts)?;
+        let cv = iterate_fit(spec, &t, &y, &start, &allowed, opts)?;
         iterations += cv.iterations;
         let mut ctot = spec.cov_full(&cv.sol.coeffs);
         for i in 0..n {
@@ -1165,6 +1235,48 @@ mod tests {
             .collect();
         ms.dedup();
         (ms.iter().map(|&m| m as f64).collect(), ms)
+    }
+
+    #[test]
+    fn fits_sharing_a_cache_are_those_made_alone_and_build_one_model_per_set_of_points() {
+        let (taus, ms) = log_taus(12, 1.0, 2000.0);
+        let n_samples = 40_000;
+        let opts = FitOptions {
+            tau_max: Some(f64::INFINITY),
+            ..FitOptions::default()
+        };
+        let cache = SpectralCache::default();
+        for (k, truth) in [[0.25, 3.6e-3, 1e-5, 0.0, 0.0], [0.0, 1e-3, 0.0, 1e-8, 0.0]]
+            .iter()
+            .enumerate()
+        {
+            // Measured-like scatter, so that the fits iterate.
+            let av: Vec<f64> = taus
+                .iter()
+                .enumerate()
+                .map(|(i, &t)| model_avar(truth, t) * (1.0 + 0.05 * ((i * 7 + k) % 5) as f64))
+                .collect();
+            let alone = fit_allan(&taus, &ms, &av, n_samples, 1.0, &opts).unwrap();
+            let shared = fit_allan_cached(&cache, &taus, &ms, &av, n_samples, 1.0, &opts).unwrap();
+            assert_eq!(format!("{alone:?}"), format!("{shared:?}"), "to the bit");
+        }
+        assert_eq!(cache.built.lock().unwrap().len(), 1);
+        let other = [1.0; 11];
+        fit_allan_cached(
+            &cache,
+            &taus[..11],
+            &ms[..11],
+            &other,
+            n_samples,
+            1.0,
+            &opts,
+        )
+        .unwrap();
+        assert_eq!(
+            cache.built.lock().unwrap().len(),
+            2,
+            "other points, another model"
+        );
     }
 
     #[test]

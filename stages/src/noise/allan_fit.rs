@@ -15,7 +15,8 @@ use sagnac_engine::{
 use serde::Deserialize;
 
 use crate::kernels::allan_fit::{
-    AllanFit, FitOptions, Floor, POWERS, Weighting, fit_allan, model_avar, noise_terms,
+    AllanFit, FitOptions, Floor, POWERS, SpectralCache, Weighting, fit_allan_cached, model_avar,
+    noise_terms,
 };
 use crate::units::{Kind, Unit, factor};
 
@@ -348,6 +349,8 @@ impl Stage for AllanFitStage {
         }
         // Channels are independent fits: one task each, gathered in channel order (so the
         // first failing channel is the one reported).
+        // Channels fitted at the same taus share one covariance model.
+        let spectra = SpectralCache::default();
         let fits: Vec<Result<ChannelFit, StageError>> = names
             .par_iter()
             .map(|name| {
@@ -380,7 +383,7 @@ impl Stage for AllanFitStage {
                     // Q = sqrt(A_-2 / 3) in arcsec for a rate in deg/h and tau in s.
                     options.fixed[0] = Some(3.0 * q * q / (to_deg_h * to_deg_h));
                 }
-                let fit = fit_allan(&taus, &ms, &avar, n_samples, tau0, &options)
+                let fit = fit_allan_cached(&spectra, &taus, &ms, &avar, n_samples, tau0, &options)
                     .map_err(|e| StageError::data(format!("channel `{name}`: {e}")))?;
                 Ok((name.clone(), taus, avar, fit))
             })
