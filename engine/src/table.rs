@@ -181,13 +181,9 @@ impl Table {
             .batches
             .iter()
             .map(|b| {
-                let columns = indices.iter().map(|&k| b.column(k).clone()).collect();
-                RecordBatch::try_new_with_options(
-                    schema.clone(),
-                    columns,
-                    &arrow::array::RecordBatchOptions::new().with_row_count(Some(b.num_rows())),
-                )
-                .expect("the columns of a valid batch")
+                b.project(indices)
+                    .and_then(|b| b.with_schema(schema.clone()))
+                    .expect("the columns of a valid batch")
             })
             .collect();
         Self { schema, batches }
