@@ -153,16 +153,20 @@ impl ExecCtx<'_> {
     /// Records a warning for the run report: something the user should look at (data
     /// dropped, a value not drawn, a fit that may not mean what it seems).
     pub fn warn(&self, message: impl Into<String>) {
-        let msg = format!("{}: {}", self.stage_id, message.into());
-        self.warnings.lock().expect("warnings lock").push(msg);
+        self.record(self.warnings, &message.into());
     }
 
     /// Records a note for the run report: what the stage did where the recipe left it a
     /// choice (the revolutions a spectrum used, rows a fit left out by design). Notes are
     /// reported apart from warnings, so that a warning keeps meaning that something is off.
     pub fn note(&self, message: impl Into<String>) {
-        let msg = format!("{}: {}", self.stage_id, message.into());
-        self.notes.lock().expect("notes lock").push(msg);
+        self.record(self.notes, &message.into());
+    }
+
+    /// Adds a message to a report list, prefixed with the stage id as every message is.
+    fn record(&self, list: &Mutex<Vec<String>>, message: &str) {
+        let msg = format!("{}: {message}", self.stage_id);
+        list.lock().expect("report list lock").push(msg);
     }
 
     /// The columns demanded of all output ports together (`None` = all).
