@@ -90,14 +90,27 @@ pub fn execute_into(
     let notes = Mutex::new(Vec::new());
     let staged = Mutex::new(Vec::new());
     let result_files = Mutex::new(BTreeSet::new());
-    let outputs: Vec<Mutex<Option<Vec<Table>>>> = (0..n).map(|_| Mutex::new(None)).collect();
-    let mut remaining: Vec<usize> = (0..n)
+    // Per stage, its output tables by port once it has run; a port's table is dropped (set to
+    // `None`) when its last consumer has run, unless it is a result. Per port, not per stage:
+    // `sync` keeps its small `difference` as a result, and its main table (the whole
+    // recording) must not live on with it.
+    let outputs: Vec<Mutex<Vec<Option<Table>>>> = (0..n).map(|_| Mutex::new(Vec::new())).collect();
+    let is_result =
+        |node: usize, port: usize| p.results.iter().any(|r| r.node == node && r.port == port);
+    let consumers: Vec<Vec<usize>> = (0..n)
         .map(|i| {
-            (0..n)
-                .map(|c| p.stages[c].inputs.iter().filter(|e| e.from == i).count())
-                .sum()
+            (0..p.stages[i].port_names.len())
+                .map(|port| {
+                    p.stages
+                        .iter()
+                        .flat_map(|c| &c.inputs)
+                        .filter(|e| e.from == i && e.port == port)
+                        .count()
+                })
+                .collect()
         })
         .collect();
+    let mut remaining = consumers.clone();
     let max_depth = p.graph.depth.iter().copied().max().unwrap_or(0);
 
     let result = (|| -> Result<(), RunError> {
@@ -117,12 +130,9 @@ pub fn execute_into(
                         .inputs
                         .iter()
                         .map(|e| {
-                            outputs[e.from]
-                                .lock()
-                                .expect("outputs lock")
-                                .as_ref()
-                                .expect("input ran")[e.port]
+                            outputs[e.from].lock().expect("outputs lock")[e.port]
                                 .clone()
+                                .expect("an input is kept until its last consumer has run")
                         })
                         .collect();
                     let ctx = ExecCtx {
@@ -140,19 +150,27 @@ pub fn execute_into(
                     let start = std::time::Instant::now();
                     let out = only_demanded(run_stage(st, &inputs, &ctx)?, &p.demand[i]);
                     progress.stage_finished(&st.id, start.elapsed().as_secs_f64());
-                    *outputs[i].lock().expect("outputs lock") = Some(out);
+                    let kept = out
+                        .into_iter()
+                        .enumerate()
+                        .map(|(port, t)| {
+                            (consumers[i].get(port).is_some_and(|&c| c > 0) || is_result(i, port))
+                                .then_some(t)
+                        })
+                        .collect();
+                    *outputs[i].lock().expect("outputs lock") = kept;
                     Ok(())
                 })
                 .collect();
             for r in level_results {
                 r?;
             }
-            // Free tables whose consumers have all run, unless they are results.
+            // Drop tables whose consumers have all run, unless they are results.
             for &i in &nodes {
                 for e in &p.stages[i].inputs {
-                    remaining[e.from] -= 1;
-                    if remaining[e.from] == 0 && !p.results.iter().any(|r| r.node == e.from) {
-                        *outputs[e.from].lock().expect("outputs lock") = None;
+                    remaining[e.from][e.port] -= 1;
+                    if remaining[e.from][e.port] == 0 && !is_result(e.from, e.port) {
+                        outputs[e.from].lock().expect("outputs lock")[e.port] = None;
                     }
                 }
             }
@@ -168,12 +186,9 @@ pub fn execute_into(
     };
     result?;
     for r in &p.results {
-        let table = outputs[r.node]
-            .lock()
-            .expect("outputs lock")
-            .as_ref()
-            .expect("result ran")[r.port]
-            .clone();
+        let table = outputs[r.node].lock().expect("outputs lock")[r.port]
+            .clone()
+            .expect("a result is kept");
         out.results.push((r.name.clone(), table));
     }
     Ok(out)
@@ -577,6 +592,98 @@ mod tests {
             src.f64_values("y").unwrap(),
             [3.0, 4.0],
             "a result keeps every column"
+        );
+    }
+
+    /// Source with two ports, `main` and `side` (each one column `x`), that keeps a handle on
+    /// `main`'s buffer so that a later stage can count who else still holds it.
+    #[derive(Debug)]
+    struct TwoPorts {
+        main: Arc<Mutex<Option<arrow::buffer::Buffer>>>,
+    }
+    /// Reports (as a warning) how many holders `TwoPorts`' `main` buffer has besides itself.
+    #[derive(Debug)]
+    struct Holders {
+        main: Arc<Mutex<Option<arrow::buffer::Buffer>>>,
+    }
+
+    impl Stage for TwoPorts {
+        fn plan(&self, _: &[SchemaRef]) -> Result<StagePlan, crate::PlanError> {
+            Ok(StagePlan::new(vec![schema("x"), schema("x")]))
+        }
+        fn run(&self, _: &[Table], ctx: &ExecCtx) -> Result<Vec<Table>, crate::StageError> {
+            let main = f64_array((0..8).map(f64::from).collect());
+            *self.main.lock().unwrap() = Some(main.to_data().buffers()[0].clone());
+            let side = f64_array(vec![0.5]);
+            Ok(vec![
+                Table::from_columns(schema("x"), &[main], ctx.batch_rows)?,
+                Table::from_columns(schema("x"), &[side], ctx.batch_rows)?,
+            ])
+        }
+    }
+
+    impl Stage for Holders {
+        fn plan(&self, _: &[SchemaRef]) -> Result<StagePlan, crate::PlanError> {
+            Ok(reads_x())
+        }
+        fn run(&self, _: &[Table], _: &ExecCtx) -> Result<Vec<Table>, crate::StageError> {
+            let held = self.main.lock().unwrap().as_ref().unwrap().strong_count() - 1;
+            Err(crate::StageError::data(format!("held {held}")))
+        }
+    }
+
+    #[test]
+    fn an_output_port_is_dropped_after_its_last_consumer_though_another_port_is_a_result() {
+        let peak = Arc::new(AtomicUsize::new(0));
+        let mut reg = registry(&peak);
+        let main = Arc::new(Mutex::new(None));
+        let (m1, m2) = (main.clone(), main.clone());
+        let mut two = doc("two_ports", vec![], 0);
+        two.outputs = vec![PortDoc::new("main", ""), PortDoc::new("side", "")];
+        reg.register(TypedFactory::new(
+            two,
+            move |_: EmptyParams, _: &CreateCtx| {
+                Ok(Box::new(TwoPorts { main: m1.clone() }) as Box<dyn Stage>)
+            },
+        ))
+        .unwrap();
+        reg.register(TypedFactory::new(
+            doc("holders", vec![], 1),
+            move |_: EmptyParams, _: &CreateCtx| {
+                Ok(Box::new(Holders { main: m2.clone() }) as Box<dyn Stage>)
+            },
+        ))
+        .unwrap();
+        // `a` reads `src.main` at level 1, `look` counts its holders at level 3.
+        let held_with = |keep: &str| {
+            let text = format!(
+                "version = 1\n[stages.src]\ntype = \"two_ports\"\n\
+                 [stages.a]\ntype = \"add_one\"\ninputs = [\"src\"]\n\
+                 [stages.a2]\ntype = \"add_one\"\ninputs = [\"a\"]\n\
+                 [stages.look]\ntype = \"holders\"\ninputs = [\"a2\"]\n\
+                 [results]\nkeep = [{keep}]\n"
+            );
+            let config =
+                parse_pipeline(&SourceFile::new("t.toml", &*text), &[], UnsetVars::Error).unwrap();
+            let planned = plan_pipeline(config, &reg, &CreateCtx::default()).unwrap();
+            let err = execute(&planned, &[], 4, &NoProgress)
+                .unwrap_err()
+                .to_string();
+            err.rsplit("held ")
+                .next()
+                .unwrap()
+                .trim()
+                .parse::<usize>()
+                .unwrap()
+        };
+        assert_eq!(
+            held_with("\"src.side\", \"look\""),
+            0,
+            "`src.main` outlived its last consumer"
+        );
+        assert!(
+            held_with("\"src\", \"src.side\", \"look\"") > 0,
+            "a result is kept (and the count sees it)"
         );
     }
 
