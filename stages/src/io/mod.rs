@@ -1,6 +1,7 @@
 //! Sources and sinks: recordings in Parquet and CSV, tables to files, and the simulator.
 
 mod common;
+mod parquet_columns;
 pub mod read;
 pub mod recording;
 pub mod simulate;

@@ -28,6 +28,7 @@ use sagnac_engine::{
 use serde::Deserialize;
 
 use super::common::{extension, is_unset, show};
+use super::parquet_columns::{WholeColumnsError, decode_whole_columns, fixed_width};
 
 /// Rows of the time column used to estimate (or check) the sample rate.
 const RATE_PROBE_ROWS: usize = 4096;
@@ -700,6 +701,43 @@ impl ReadStage {
         Ok(per_group.into_iter().flatten().collect())
     }
 
+    /// The decoded columns (by output index) each in one buffer, when every one of them holds
+    /// fixed-width values of its output type and none has a missing value; `None` otherwise
+    /// (the batch-by-batch reader then converts them, or reports the missing values).
+    fn decode_parquet_whole(
+        &self,
+        src: &Source,
+        decode: &[usize],
+        batch_rows: usize,
+    ) -> Result<Option<Vec<Vec<ArrayRef>>>, StageError> {
+        let md = src
+            .parquet
+            .as_ref()
+            .ok_or_else(|| StageError::Internal("parquet metadata missing".into()))?;
+        let types: Vec<DataType> = decode
+            .iter()
+            .map(|&k| src.schema.field(k).data_type().clone())
+            .collect();
+        let eligible = decode.iter().zip(&types).all(|(&k, t)| {
+            src.file_schema.field(src.file_index[k]).data_type() == t && fixed_width(t).is_some()
+        });
+        if !eligible {
+            return Ok(None);
+        }
+        let roots: Vec<usize> = decode.iter().map(|&k| src.file_index[k]).collect();
+        match decode_whole_columns(&self.path, md, &roots, &types, batch_rows) {
+            Ok(columns) => {
+                let mut chunks: Vec<Vec<ArrayRef>> = vec![Vec::new(); src.schema.fields().len()];
+                for (&k, c) in decode.iter().zip(columns) {
+                    chunks[k].push(c);
+                }
+                Ok(Some(chunks))
+            }
+            Err(WholeColumnsError::Nulls) => Ok(None),
+            Err(WholeColumnsError::Read(e)) => Err(StageError::io(show(&self.path), e)),
+        }
+    }
+
     fn decode_csv(
         &self,
         src: &Source,
@@ -754,29 +792,22 @@ impl Stage for ReadStage {
                         .is_none_or(|d| d.contains(schema.field(k).name()))
             })
             .collect();
-        let raw = match src.kind {
-            Kind::Parquet => self.decode_parquet(&src, &decode, batch_rows)?,
-            Kind::Csv => self.decode_csv(&src, &decode, batch_rows)?,
+        // Decoded columns by output index, in chunks that line up across the columns.
+        let whole = match src.kind {
+            Kind::Parquet => self.decode_parquet_whole(&src, &decode, batch_rows)?,
+            Kind::Csv => None,
         };
-
-        // Decoded columns by output index, batch by batch (zero-copy; time cast if not f64).
-        let file_names: Vec<&String> = src.file_schema.fields().iter().map(|f| f.name()).collect();
-        let mut chunks: Vec<Vec<ArrayRef>> = vec![Vec::new(); schema.fields().len()];
-        for b in &raw {
-            for &k in &decode {
-                let name = file_names[src.file_index[k]];
-                let col = b
-                    .column_by_name(name)
-                    .ok_or_else(|| StageError::Internal(format!("decoded batch lacks `{name}`")))?;
-                let col = if col.data_type() == schema.field(k).data_type() {
-                    col.clone()
-                } else {
-                    cast(col, schema.field(k).data_type())?
+        let mut chunks = match whole {
+            Some(chunks) => chunks,
+            None => {
+                let raw = match src.kind {
+                    Kind::Parquet => self.decode_parquet(&src, &decode, batch_rows)?,
+                    Kind::Csv => self.decode_csv(&src, &decode, batch_rows)?,
                 };
-                chunks[k].push(col);
+                by_column(&src, &decode, &raw)?
             }
-        }
-        let rows: usize = raw.iter().map(RecordBatch::num_rows).sum();
+        };
+        let rows: usize = chunks[src.time].iter().map(Array::len).sum();
         if rows == 0 {
             return Err(StageError::data(format!(
                 "{}: the file has no data rows",
@@ -804,10 +835,20 @@ impl Stage for ReadStage {
         // no consumer demanded, so nothing is allocated for them.
         let out_schema = Arc::new(schema.project(&decode)?);
         let mut batches = Vec::new();
-        for (i, b) in raw.iter().enumerate() {
-            let n = b.num_rows();
-            let columns: Vec<ArrayRef> = decode.iter().map(|&k| chunks[k][i].clone()).collect();
+        // Every decoded column has its chunks at the same rows as time's.
+        for (i, time_chunk) in chunks[src.time].iter().enumerate() {
+            let columns = decode
+                .iter()
+                .map(|&k| {
+                    if k == src.time {
+                        time_chunk.clone()
+                    } else {
+                        chunks[k][i].clone()
+                    }
+                })
+                .collect();
             let batch = RecordBatch::try_new(out_schema.clone(), columns)?;
+            let n = batch.num_rows();
             let mut start = 0;
             while start < n {
                 let len = batch_rows.min(n - start);
@@ -817,6 +858,32 @@ impl Stage for ReadStage {
         }
         Ok(vec![Table::new(out_schema, batches)?])
     }
+}
+
+/// Decoded batches as columns by output index, batch by batch (zero-copy; converted where the
+/// file's type is not the output's).
+fn by_column(
+    src: &Source,
+    decode: &[usize],
+    raw: &[RecordBatch],
+) -> Result<Vec<Vec<ArrayRef>>, StageError> {
+    let file_names: Vec<&String> = src.file_schema.fields().iter().map(|f| f.name()).collect();
+    let mut chunks: Vec<Vec<ArrayRef>> = vec![Vec::new(); src.schema.fields().len()];
+    for b in raw {
+        for &k in decode {
+            let name = file_names[src.file_index[k]];
+            let col = b
+                .column_by_name(name)
+                .ok_or_else(|| StageError::Internal(format!("decoded batch lacks `{name}`")))?;
+            let col = if col.data_type() == src.schema.field(k).data_type() {
+                col.clone()
+            } else {
+                cast(col, src.schema.field(k).data_type())?
+            };
+            chunks[k].push(col);
+        }
+    }
+    Ok(chunks)
 }
 
 /// The time column as chunks of f64 with row offsets, for checks and messages.
@@ -1232,6 +1299,10 @@ mod tests {
         );
         let gx = t.column("gyro_x").unwrap();
         assert_eq!(gx.as_primitive::<Int64Type>().value(94), 194);
+        // Each column is decoded into one buffer across the row groups, so that later stages
+        // read it whole without a copy.
+        assert!(t.f64_column("inner_angle").unwrap().is_borrowed());
+        assert!(t.f64_column("time").unwrap().is_borrowed());
     }
 
     #[test]
@@ -1446,6 +1517,33 @@ mod tests {
             e.contains("`inner_angle` is inf at row 5 (t = 0.05 s)") && e.contains("bad.parquet"),
             "{e}"
         );
+        // A missing value in a Parquet column is named like one in a CSV (the file is decoded
+        // batch by batch to find it).
+        let rec = recording(20, 100.0);
+        let k = rec.schema().index_of("inner_angle").unwrap();
+        let mut fields = rec.schema().fields().to_vec();
+        fields[k] = Arc::new(fields[k].as_ref().clone().with_nullable(true));
+        let nullable = Arc::new(arrow::datatypes::Schema::new_with_metadata(
+            fields,
+            rec.schema().metadata().clone(),
+        ));
+        let mut cols = rec.columns().to_vec();
+        cols[k] = Arc::new(Float64Array::from(
+            (0..20)
+                .map(|i| (i != 7).then_some(f64::from(i)))
+                .collect::<Vec<_>>(),
+        ));
+        write_parquet(
+            &path,
+            &arrow::array::RecordBatch::try_new(nullable, cols).unwrap(),
+            Some(8),
+        );
+        let e = run(dir.path(), &read_stage(&path, ""), &[]).unwrap_err();
+        assert!(
+            e.contains("`inner_angle` is missing at row 7 (t = 0.07 s)"),
+            "{e}"
+        );
+        write_parquet(&path, &rec, None);
         // A column nobody reads is not decoded, so not checked.
         let stages = format!(
             "{}[stages.p]\ntype = \"probe\"\ninputs = [\"raw\"]\nparams = {{ columns = [\"gyro_x\"] }}\n",
