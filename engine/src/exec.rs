@@ -2,7 +2,7 @@
 //! branches) run concurrently; a table carries on only the columns read downstream, and is
 //! dropped as soon as its last consumer has run.
 
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
@@ -122,6 +122,31 @@ pub fn execute_into(
                 .copied()
                 .filter(|&i| p.graph.depth[i] == level)
                 .collect();
+            // Per stage of the level and input: whether the stage is the last to read that
+            // table (no other stage of this level or a later one reads it, nor a later input
+            // of the stage itself, and it is no result), so that it gets the table, not a clone.
+            let mut level_reads: BTreeMap<(usize, usize), Vec<usize>> = BTreeMap::new();
+            for &i in &nodes {
+                for e in &p.stages[i].inputs {
+                    level_reads.entry((e.from, e.port)).or_default().push(i);
+                }
+            }
+            let mut hand_over: Vec<Vec<bool>> = vec![Vec::new(); n];
+            for &i in &nodes {
+                let edges = &p.stages[i].inputs;
+                hand_over[i] = edges
+                    .iter()
+                    .enumerate()
+                    .map(|(j, e)| {
+                        let key = (e.from, e.port);
+                        let readers = &level_reads[&key];
+                        !is_result(e.from, e.port)
+                            && remaining[e.from][e.port] == readers.len()
+                            && readers.iter().all(|&r| r == i)
+                            && edges[j + 1..].iter().all(|l| (l.from, l.port) != key)
+                    })
+                    .collect();
+            }
             let level_results: Vec<Result<(), RunError>> = nodes
                 .par_iter()
                 .map(|&i| {
@@ -129,9 +154,11 @@ pub fn execute_into(
                     let inputs: Vec<Table> = st
                         .inputs
                         .iter()
-                        .map(|e| {
-                            outputs[e.from].lock().expect("outputs lock")[e.port]
-                                .clone()
+                        .zip(&hand_over[i])
+                        .map(|(e, &last)| {
+                            let mut slot = outputs[e.from].lock().expect("outputs lock");
+                            let table = &mut slot[e.port];
+                            if last { table.take() } else { table.clone() }
                                 .expect("an input is kept until its last consumer has run")
                         })
                         .collect();
@@ -148,7 +175,7 @@ pub fn execute_into(
                     };
                     progress.stage_started(&st.id);
                     let start = std::time::Instant::now();
-                    let out = only_demanded(run_stage(st, &inputs, &ctx)?, &p.demand[i]);
+                    let out = only_demanded(run_stage(st, inputs, &ctx)?, &p.demand[i]);
                     progress.stage_finished(&st.id, start.elapsed().as_secs_f64());
                     let kept = out
                         .into_iter()
@@ -194,8 +221,8 @@ pub fn execute_into(
     Ok(out)
 }
 
-fn run_stage(st: &PlannedStage, inputs: &[Table], ctx: &ExecCtx) -> Result<Vec<Table>, RunError> {
-    let outcome = catch_unwind(AssertUnwindSafe(|| st.stage.run(inputs, ctx)));
+fn run_stage(st: &PlannedStage, inputs: Vec<Table>, ctx: &ExecCtx) -> Result<Vec<Table>, RunError> {
+    let outcome = catch_unwind(AssertUnwindSafe(|| st.stage.run_owned(inputs, ctx)));
     let tables = match outcome {
         Ok(Ok(t)) => t,
         Ok(Err(source)) => {
@@ -685,6 +712,70 @@ mod tests {
             held_with("\"src\", \"src.side\", \"look\"") > 0,
             "a result is kept (and the count sees it)"
         );
+    }
+
+    /// Reports (as an error) whether it could take its input's `x` buffer for itself.
+    #[derive(Debug)]
+    struct Taker;
+
+    impl Stage for Taker {
+        fn plan(&self, _: &[SchemaRef]) -> Result<StagePlan, crate::PlanError> {
+            Ok(reads_x())
+        }
+        fn run(&self, inputs: &[Table], ctx: &ExecCtx) -> Result<Vec<Table>, crate::StageError> {
+            self.run_owned(inputs.to_vec(), ctx)
+        }
+        fn run_owned(
+            &self,
+            inputs: Vec<Table>,
+            _: &ExecCtx,
+        ) -> Result<Vec<Table>, crate::StageError> {
+            let mut parts = inputs.into_iter().next().unwrap().into_column_chunks();
+            let taken = parts.take("x")?.is_ok();
+            Err(crate::StageError::data(format!("taken {taken}")))
+        }
+    }
+
+    #[test]
+    fn the_last_reader_of_a_table_gets_it_and_others_a_clone() {
+        let peak = Arc::new(AtomicUsize::new(0));
+        let mut reg = registry(&peak);
+        reg.register(TypedFactory::new(
+            doc("look2", vec![], 2),
+            |_: EmptyParams, _: &CreateCtx| Ok(Box::new(Look) as Box<dyn Stage>),
+        ))
+        .unwrap();
+        reg.register(TypedFactory::new(
+            doc("taker", vec![], 1),
+            |_: EmptyParams, _: &CreateCtx| Ok(Box::new(Taker) as Box<dyn Stage>),
+        ))
+        .unwrap();
+        let taken = |rest: &str| {
+            let text = format!(
+                "version = 1\n[stages.src]\ntype = \"count\"\nparams = {{ n = 10 }}\n\
+                 [stages.t]\ntype = \"taker\"\ninputs = [\"src\"]\n{rest}"
+            );
+            let config =
+                parse_pipeline(&SourceFile::new("t.toml", &*text), &[], UnsetVars::Error).unwrap();
+            let planned = plan_pipeline(config, &reg, &CreateCtx::default()).unwrap();
+            let err = execute(&planned, &[], 4, &NoProgress)
+                .unwrap_err()
+                .to_string();
+            err.ends_with("taken true")
+        };
+        assert!(taken(""), "the only reader");
+        assert!(
+            !taken("[stages.b]\ntype = \"add_one\"\ninputs = [\"src\"]\n"),
+            "another reader at the same level"
+        );
+        assert!(
+            !taken(
+                "[stages.b]\ntype = \"add_one\"\ninputs = [\"t\"]\n\
+                 [stages.c]\ntype = \"look2\"\ninputs = [\"b\", \"src\"]\n"
+            ),
+            "a later reader"
+        );
+        assert!(!taken("[results]\nkeep = [\"src\", \"t\"]\n"), "a result");
     }
 
     #[test]

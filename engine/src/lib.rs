@@ -13,6 +13,7 @@ pub mod exec;
 pub mod graph;
 pub mod memory;
 pub mod output;
+pub mod owned_column;
 pub mod plan;
 pub mod plugin;
 pub mod registry;

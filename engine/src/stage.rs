@@ -71,6 +71,14 @@ pub trait Stage: Send + Sync + Debug {
     /// Does the work on the input tables; returns one table per output port, each with exactly
     /// the schema the plan gave for that port.
     fn run(&self, inputs: &[Table], ctx: &ExecCtx) -> Result<Vec<Table>, StageError>;
+    /// [`Stage::run`] on tables of its own: the engine calls this, and moves in each input
+    /// this stage is the last to read (otherwise a clone sharing the buffers). A stage that
+    /// makes new columns of the size of old ones may override it to write them into the old
+    /// buffers ([`crate::owned_column`]), which it can do only for buffers no one else holds,
+    /// and must check. The default borrows them for [`Stage::run`].
+    fn run_owned(&self, inputs: Vec<Table>, ctx: &ExecCtx) -> Result<Vec<Table>, StageError> {
+        self.run(&inputs, ctx)
+    }
 }
 
 /// What a stage may use while running.

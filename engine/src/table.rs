@@ -12,6 +12,7 @@ use arrow::error::ArrowError;
 
 use crate::column::F64Column;
 use crate::error::StageError;
+use crate::owned_column::ColumnChunks;
 
 #[derive(Debug, Clone)]
 pub struct Table {
@@ -187,6 +188,22 @@ impl Table {
             })
             .collect();
         Self { schema, batches }
+    }
+
+    /// The table taken apart into its columns' chunks, to take columns out and put new ones in
+    /// ([`ColumnChunks`]); a column's buffer can be taken only once no other table holds it.
+    #[must_use]
+    pub fn into_column_chunks(self) -> ColumnChunks {
+        let batch_rows = self.batches.iter().map(RecordBatch::num_rows).collect();
+        let mut columns: Vec<Vec<ArrayRef>> = (0..self.schema.fields().len())
+            .map(|_| Vec::with_capacity(self.batches.len()))
+            .collect();
+        for b in self.batches {
+            for (c, a) in columns.iter_mut().zip(b.columns()) {
+                c.push(a.clone());
+            }
+        }
+        ColumnChunks::new(self.schema, columns, batch_rows)
     }
 
     /// Concatenates all batches into one.

@@ -353,8 +353,7 @@ unsafe extern "C" fn run_stage(
             &info.protected,
             &sinks,
         );
-        let result = stage.run(&tables, &ctx);
-        drop(tables);
+        let result = stage.run_owned(tables, &ctx);
         // ABI v1 carries warnings only: a plugin's notes reach the report as warnings rather
         // than not at all.
         for w in sinks.warnings().into_iter().chain(sinks.notes()) {

@@ -141,24 +141,17 @@ impl Trend {
     }
 }
 
-/// `out[c][k] = values[c][k] - trends[c].eval(times[k])` for every column `c`, the same to
-/// the bit. Trends of one span and order share their Legendre values at each time, so the
+/// `values[c][k] -= trends[c].eval(times[k])` for every column `c`, in place (a residual is
+/// written over its signal), the same to the bit as that expression. Trends of one span and order share their Legendre values at each time, so the
 /// recurrence runs once per row for all columns (four rows side by side, as in
 /// [`Trend::eval_many`]); trends that differ in span or order are evaluated one by one.
 ///
 /// # Panics
-/// If the numbers of trends, inputs and outputs differ, or any slice differs in length from
-/// `times`.
-pub fn subtract_trends(
-    trends: &[&Trend],
-    times: &[f64],
-    values: &[&[f64]],
-    out: &mut [&mut [f64]],
-) {
+/// If the numbers of trends and columns differ, or any column differs in length from `times`.
+pub fn subtract_trends(trends: &[&Trend], times: &[f64], values: &mut [&mut [f64]]) {
     const LANES: usize = 4;
-    assert!(trends.len() == values.len() && trends.len() == out.len());
+    assert!(trends.len() == values.len());
     assert!(values.iter().all(|v| v.len() == times.len()));
-    assert!(out.iter().all(|v| v.len() == times.len()));
     let Some(first) = trends.first() else {
         return;
     };
@@ -168,10 +161,11 @@ pub fn subtract_trends(
             && t.coefficients.len() == first.coefficients.len()
     });
     if !shared {
-        for ((t, v), o) in trends.iter().zip(values).zip(out.iter_mut()) {
-            t.eval_many(times, o);
-            for (o, v) in o.iter_mut().zip(v.iter()) {
-                *o = v - *o;
+        let mut fitted = vec![0.0; times.len()];
+        for (t, v) in trends.iter().zip(values.iter_mut()) {
+            t.eval_many(times, &mut fitted);
+            for (v, f) in v.iter_mut().zip(&fitted) {
+                *v -= f;
             }
         }
         return;
@@ -190,7 +184,7 @@ pub fn subtract_trends(
         for (j, &(a, b)) in ratios.iter().enumerate() {
             basis[j + 2] = std::array::from_fn(|l| a * s[l] * basis[j + 1][l] - b * basis[j][l]);
         }
-        for ((t, v), o) in trends.iter().zip(values).zip(out.iter_mut()) {
+        for (t, v) in trends.iter().zip(values.iter_mut()) {
             let c = &t.coefficients;
             // The sum in `eval`'s order: c0, then c1 s, then each higher term.
             let mut sum = [c[0]; LANES];
@@ -200,13 +194,13 @@ pub fn subtract_trends(
                 }
             }
             for l in 0..LANES {
-                o[k0 + l] = v[k0 + l] - sum[l];
+                v[k0 + l] -= sum[l];
             }
         }
     }
     for k in full..times.len() {
-        for ((t, v), o) in trends.iter().zip(values).zip(out.iter_mut()) {
-            o[k] = v[k] - t.eval(times[k]);
+        for (t, v) in trends.iter().zip(values.iter_mut()) {
+            v[k] -= t.eval(times[k]);
         }
     }
 }
@@ -315,11 +309,10 @@ mod tests {
                     .iter()
                     .map(|_| (0..n).map(|_| 100.0 * rng.random::<f64>()).collect())
                     .collect();
-                let mut outs: Vec<Vec<f64>> = set.iter().map(|_| vec![f64::NAN; n]).collect();
+                let mut outs = values.clone();
                 let refs: Vec<&Trend> = set.iter().collect();
-                let inputs: Vec<&[f64]> = values.iter().map(Vec::as_slice).collect();
                 let mut slots: Vec<&mut [f64]> = outs.iter_mut().map(Vec::as_mut_slice).collect();
-                subtract_trends(&refs, &times, &inputs, &mut slots);
+                subtract_trends(&refs, &times, &mut slots);
                 for ((t, v), o) in set.iter().zip(&values).zip(&outs) {
                     for k in 0..n {
                         let want = v[k] - t.eval(times[k]);

@@ -6,9 +6,9 @@ use rayon::prelude::*;
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
-use arrow::array::{Array, ArrayRef, Float64Array, RecordBatch, StringArray, UInt32Array};
+use arrow::array::{Array, ArrayRef, StringArray, UInt32Array};
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
-use sagnac_engine::column::F64Column;
+use sagnac_engine::owned_column::OwnedValues;
 use sagnac_engine::schema::{NUMERIC, field, require_column, sample_rate, unit_of, with_unit};
 use sagnac_engine::table::f64_array;
 use sagnac_engine::{
@@ -331,7 +331,16 @@ impl Stage for Detrend {
     }
 
     fn run(&self, inputs: &[Table], ctx: &ExecCtx) -> Result<Vec<Table>, StageError> {
-        let input = &inputs[0];
+        self.run_owned(inputs.to_vec(), ctx)
+    }
+
+    /// The residuals are written over the columns they come from when this stage is their
+    /// last reader (no fresh 29 MB buffers at the recipe's peak of memory).
+    fn run_owned(&self, inputs: Vec<Table>, ctx: &ExecCtx) -> Result<Vec<Table>, StageError> {
+        let input = inputs
+            .into_iter()
+            .next()
+            .ok_or_else(|| StageError::Internal("detrend has one input".into()))?;
         let l = self
             .layout(input.schema())
             .map_err(|e| StageError::Internal(e.to_string()))?;
@@ -405,24 +414,26 @@ impl Stage for Detrend {
                 let means: Vec<f64> = block_rows.iter().map(|b| block_mean(&v, b)).collect();
                 let trend = fit_trend(&block_time, &means, self.params.order, t_min, t_max)
                     .map_err(|e| StageError::data(format!("column `{c}`: {e}")))?;
-                Ok((c.clone(), trend, means, v))
+                Ok((c.clone(), trend, means))
             })
             .collect();
-        let mut trends: Vec<(String, Trend, Vec<f64>)> = Vec::new();
-        let mut values = Vec::new();
-        for r in fitted {
-            let (c, trend, means, v) = r?;
-            values.push(v);
-            trends.push((c, trend, means));
-        }
-        // The residuals of every column at once, in parallel stretches of rows: the columns
-        // share the Legendre values of each time.
+        let trends: Vec<(String, Trend, Vec<f64>)> =
+            fitted.into_iter().collect::<Result<_, _>>()?;
+        // The residuals of every column at once, in parallel stretches of rows (the columns
+        // share the Legendre values of each time), over the signal's own buffer where no one
+        // else holds it, else over a copy.
         let n = time.len();
-        let mut residuals: Vec<Vec<f64>> = values.iter().map(|_| vec![0.0; n]).collect();
+        let residual_schema = Self::residual_schema(input.schema(), &l.columns);
+        let mut parts = input.into_column_chunks();
+        let mut values: Vec<OwnedValues> = l
+            .columns
+            .iter()
+            .map(|c| parts.take_f64(c))
+            .collect::<Result<_, _>>()?;
         {
             let refs: Vec<&Trend> = trends.iter().map(|(_, t, _)| t).collect();
             let pieces = split_by_stretch(
-                residuals.iter_mut().map(Vec::as_mut_slice),
+                values.iter_mut().map(OwnedValues::values_mut::<f64>),
                 n,
                 RESIDUAL_STRETCH,
             );
@@ -431,27 +442,13 @@ impl Stage for Detrend {
                 .enumerate()
                 .for_each(|(i, mut piece)| {
                     let rows = i * RESIDUAL_STRETCH..((i + 1) * RESIDUAL_STRETCH).min(n);
-                    let inputs: Vec<&[f64]> = values.iter().map(|v| &v[rows.clone()]).collect();
-                    subtract_trends(&refs, &time[rows], &inputs, &mut piece);
+                    subtract_trends(&refs, &time[rows], &mut piece);
                 });
         }
-        let mut new_cols: Vec<(usize, Float64Array)> = Vec::new();
-        for ((c, _, _), r) in trends.iter().zip(residuals) {
-            new_cols.push((input.schema().index_of(c)?, Float64Array::from(r)));
+        for (c, v) in l.columns.iter().zip(values) {
+            parts.put(c, &(Arc::new(v.into_f64_array()) as ArrayRef))?;
         }
-
-        let residual_schema = Self::residual_schema(input.schema(), &l.columns);
-        let mut start = 0;
-        let mut batches = Vec::with_capacity(input.batches().len());
-        for b in input.batches() {
-            let mut cols = b.columns().to_vec();
-            for (idx, arr) in &new_cols {
-                cols[*idx] = Arc::new(arr.slice(start, b.num_rows())) as ArrayRef;
-            }
-            start += b.num_rows();
-            batches.push(RecordBatch::try_new(residual_schema.clone(), cols)?);
-        }
-        let residual = Table::new(residual_schema, batches)?;
+        let residual = parts.into_table(residual_schema)?;
 
         let unit = l.unit.as_deref();
         let mut ch = Vec::new();
@@ -496,12 +493,11 @@ impl Stage for Detrend {
     }
 }
 
-/// One detrended column: name, trend, block means, column index, residual.
+/// A column's name, fitted trend and block means.
+type FittedColumn = (String, Trend, Vec<f64>);
+
 /// Rows per parallel task of the trend subtraction.
 const RESIDUAL_STRETCH: usize = 1 << 16;
-
-/// A column's name, fitted trend, block means and values.
-type FittedColumn = (String, Trend, Vec<f64>, F64Column);
 
 #[cfg(test)]
 mod tests {
@@ -515,7 +511,7 @@ mod tests {
 
     use super::*;
     use crate::kernels::allan::{oavar, phase_from_rate};
-    use crate::signal::test_stage::run_stage;
+    use crate::signal::test_stage::{run_stage, run_stage_owned};
 
     /// A table `time, g, other` at `fs` Hz (rows at `time[k]`), `g` in deg/h.
     fn table(time: &[f64], g: &[f64], fs: f64, revolution: Option<&[u32]>) -> Table {
@@ -754,6 +750,39 @@ mod tests {
         eprintln!("1024 s: {r1} +- {e1}; 2048 s: {r2} +- {e2}");
         assert!((r1 - 0.95).abs() < 3.0 * e1 + 0.01, "1024 s: {r1} +- {e1}");
         assert!((r2 - 0.83).abs() < 3.0 * e2 + 0.02, "2048 s: {r2} +- {e2}");
+    }
+
+    #[test]
+    fn the_last_reader_writes_the_residual_over_the_signal_with_the_same_bits() {
+        let fs = 10.0;
+        let time: Vec<f64> = (1..=5_000).map(|k| f64::from(k) / fs).collect();
+        let g: Vec<f64> = time
+            .iter()
+            .map(|&t| 0.3 + 1e-3 * t + (0.37 * t).sin())
+            .collect();
+        let params = "columns = [\"g\"]\norder = 3";
+        let (copied, _) = run_stage(&factory(), params, &[table(&time, &g, fs, None)]).unwrap();
+        let input = table(&time, &g, fs, None);
+        let signal = input.f64_column("g").unwrap().as_ptr();
+        let (owned, _) = run_stage_owned(&factory(), params, vec![input]).unwrap();
+        let residual = owned[0].f64_column("g").unwrap();
+        assert!(std::ptr::eq(residual.as_ptr(), signal), "written in place");
+        let bits = |t: &Table| -> Vec<u64> {
+            t.f64_values("g")
+                .unwrap()
+                .iter()
+                .map(|v| v.to_bits())
+                .collect()
+        };
+        assert_eq!(bits(&owned[0]), bits(&copied[0]));
+        assert_eq!(owned[0].schema(), copied[0].schema());
+        assert_eq!(owned[0].f64_values("other").unwrap(), vec![1.5; time.len()]);
+        // A signal someone else still holds is left as it was.
+        let input = table(&time, &g, fs, None);
+        let held = input.clone();
+        let (owned, _) = run_stage_owned(&factory(), params, vec![input]).unwrap();
+        assert_eq!(bits(&owned[0]), bits(&copied[0]));
+        assert_eq!(held.f64_values("g").unwrap(), g);
     }
 
     #[test]

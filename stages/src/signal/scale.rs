@@ -248,6 +248,62 @@ impl Stage for Scale {
         Ok(plan)
     }
 
+    /// Counts (`Int64`) or `Float64` values are scaled in their own buffer when this stage is
+    /// the last to read them and no one else holds it (`f64` is as wide as `i64`): no fresh
+    /// columns beside the recording's.
+    fn run_owned(&self, inputs: Vec<Table>, ctx: &ExecCtx) -> Result<Vec<Table>, StageError> {
+        if self.params.accumulate {
+            return self.run(&inputs, ctx);
+        }
+        let input = inputs
+            .into_iter()
+            .next()
+            .ok_or_else(|| StageError::Internal("scale has one input".into()))?;
+        let factors = self
+            .factors(input.schema())
+            .map_err(|e| StageError::Internal(e.to_string()))?;
+        let out_schema = self
+            .plan(&[input.schema().clone()])
+            .map_err(|e| StageError::Internal(e.to_string()))?
+            .outputs
+            .remove(0);
+        let mut parts = input.into_column_chunks();
+        for (c, &(k, _)) in self.params.columns.iter().zip(&factors) {
+            const STRETCH: usize = 1 << 16;
+            let chunks = match parts.take(c)? {
+                Ok(mut v) if v.data_type() == &DataType::Int64 => {
+                    v.values_mut::<i64>().par_chunks_mut(STRETCH).for_each(|s| {
+                        for x in s {
+                            // The f64 bits of the scaled count, over the count.
+                            *x = (*x as f64 * k).to_bits().cast_signed();
+                        }
+                    });
+                    parts.put(c, &(Arc::new(v.into_f64_array()) as ArrayRef))?;
+                    continue;
+                }
+                Ok(mut v) if v.data_type() == &DataType::Float64 => {
+                    v.values_mut::<f64>()
+                        .par_chunks_mut(STRETCH)
+                        .for_each(|s| s.iter_mut().for_each(|x| *x *= k));
+                    parts.put(c, &(Arc::new(v.into_f64_array()) as ArrayRef))?;
+                    continue;
+                }
+                Ok(v) => vec![v.into_array()],
+                Err(chunks) => chunks,
+            };
+            let converted: Vec<ArrayRef> = chunks
+                .par_iter()
+                .map(|chunk| convert(chunk, k, None))
+                .collect::<Result<_, _>>()?;
+            if converted.len() == 1 {
+                parts.put(c, &converted[0])?;
+            } else {
+                parts.put_chunks(c, converted)?;
+            }
+        }
+        Ok(vec![parts.into_table(out_schema)?])
+    }
+
     fn run(&self, inputs: &[Table], _ctx: &ExecCtx) -> Result<Vec<Table>, StageError> {
         let input = &inputs[0];
         let schema = input.schema();
@@ -400,7 +456,7 @@ fn convert(col: &ArrayRef, k: f64, accumulate_from: Option<f64>) -> Result<Array
 mod tests {
     use std::collections::HashMap;
 
-    use arrow::array::Int64Array;
+    use arrow::array::{AsArray, Int64Array};
     use arrow::datatypes::Schema;
     use sagnac_engine::StageFactory;
     use sagnac_engine::schema::{SAMPLE_RATE_KEY, field, unit_of};
@@ -428,6 +484,11 @@ mod tests {
     }
 
     fn scale(params: &str, t: &Table) -> Result<Table, String> {
+        scale_with(params, t.clone(), false)
+    }
+
+    /// `scale` through `run_owned` (the table moved in, as for its last reader) or `run`.
+    fn scale_with(params: &str, t: Table, owned: bool) -> Result<Table, String> {
         let p = sagnac_engine::StageParams::from_table(params.parse().unwrap());
         let stage = factory()
             .create(&p, &CreateCtx::default())
@@ -437,10 +498,68 @@ mod tests {
             .map_err(|e| e.to_string())?;
         let sinks = CtxSinks::default();
         let ctx = ExecCtx::new("s", 1024, vec![None], &[], &sinks);
-        Ok(stage
-            .run(std::slice::from_ref(t), &ctx)
-            .map_err(|e| e.to_string())?
-            .remove(0))
+        let out = if owned {
+            stage.run_owned(vec![t], &ctx)
+        } else {
+            stage.run(std::slice::from_ref(&t), &ctx)
+        };
+        Ok(out.map_err(|e| e.to_string())?.remove(0))
+    }
+
+    #[test]
+    fn the_last_reader_scales_counts_and_rates_in_their_own_buffers_with_the_same_bits() {
+        let pulses: Vec<i64> = (0..40).map(|i| (i * 37) % 11 - 5).collect();
+        let params = "columns = [\"g\"]\nto = \"deg/h\"";
+        let bits = |t: &Table| -> Vec<u64> {
+            t.f64_values("g")
+                .unwrap()
+                .iter()
+                .map(|v| v.to_bits())
+                .collect()
+        };
+        // The counts are in one buffer, as `read` leaves them.
+        let whole = |pulses: &[i64]| {
+            let t = input(pulses, "1.5");
+            let g = t.column("g").unwrap();
+            let schema = t.schema().clone();
+            let time = t.column("time").unwrap();
+            drop(t);
+            Table::from_columns(schema, &[time, g], 3).unwrap()
+        };
+        let copied = scale(params, &whole(&pulses)).unwrap();
+        let t = whole(&pulses);
+        let counts = t.batches()[0].column(1).to_data().buffers()[0].as_ptr();
+        let owned = scale_with(params, t, true).unwrap();
+        let rates = owned.batches()[0].column(1).to_data().buffers()[0].as_ptr();
+        assert!(std::ptr::eq(rates, counts), "scaled in place");
+        assert_eq!(bits(&owned), bits(&copied));
+        assert_eq!(owned.schema(), copied.schema());
+        // Rates scaled again (deg/h to deg/s), in place too.
+        let again = "columns = [\"g\"]\nto = \"deg/s\"";
+        let want = bits(&scale(again, &owned).unwrap());
+        let ptr = owned.batches()[0].column(1).to_data().buffers()[0].as_ptr();
+        let twice = scale_with(again, owned, true).unwrap();
+        assert!(std::ptr::eq(
+            twice.batches()[0].column(1).to_data().buffers()[0].as_ptr(),
+            ptr
+        ));
+        assert_eq!(bits(&twice), want);
+        // Counts someone else holds are copied, and left as they were.
+        let t = whole(&pulses);
+        let held = t.clone();
+        let owned = scale_with(params, t, true).unwrap();
+        assert_eq!(bits(&owned), bits(&copied));
+        assert_eq!(
+            held.column("g")
+                .unwrap()
+                .as_primitive::<arrow::datatypes::Int64Type>()
+                .values()
+                .as_ref(),
+            pulses.as_slice()
+        );
+        // Counts in chunks of their own are converted chunk by chunk.
+        let owned = scale_with(params, input(&pulses, "1.5"), true).unwrap();
+        assert_eq!(bits(&owned), bits(&copied));
     }
 
     #[test]

@@ -11,6 +11,25 @@ pub fn run_stage<P: serde::de::DeserializeOwned + 'static>(
     params: &str,
     inputs: &[Table],
 ) -> Result<(Vec<Table>, Vec<String>), String> {
+    run_stage_with(factory, params, inputs.to_vec(), false)
+}
+
+/// [`run_stage`] through `Stage::run_owned`, with the inputs moved in as the engine does for
+/// their last reader.
+pub fn run_stage_owned<P: serde::de::DeserializeOwned + 'static>(
+    factory: &TypedFactory<P>,
+    params: &str,
+    inputs: Vec<Table>,
+) -> Result<(Vec<Table>, Vec<String>), String> {
+    run_stage_with(factory, params, inputs, true)
+}
+
+fn run_stage_with<P: serde::de::DeserializeOwned + 'static>(
+    factory: &TypedFactory<P>,
+    params: &str,
+    inputs: Vec<Table>,
+    owned: bool,
+) -> Result<(Vec<Table>, Vec<String>), String> {
     let p = StageParams::from_table(params.parse().map_err(|e| format!("{e}"))?);
     let stage = factory.create(&p, &CreateCtx::default()).map_err(|e| {
         e.iter()
@@ -25,7 +44,12 @@ pub fn run_stage<P: serde::de::DeserializeOwned + 'static>(
     })?;
     let sinks = CtxSinks::default();
     let ctx = ExecCtx::new("s", 4096, vec![None; plan.outputs.len()], &[], &sinks);
-    let out = stage.run(inputs, &ctx).map_err(|e| e.to_string())?;
+    let out = if owned {
+        stage.run_owned(inputs, &ctx)
+    } else {
+        stage.run(&inputs, &ctx)
+    }
+    .map_err(|e| e.to_string())?;
     for (t, s) in out.iter().zip(&plan.outputs) {
         assert_eq!(
             t.schema().fields(),
