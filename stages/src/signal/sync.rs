@@ -474,9 +474,16 @@ impl Stage for SyncStage {
             }
             Ok(time)
         };
-        let load_angle = || -> Result<Vec<f64>, StageError> {
-            let mut wrapped = input.f64_values(&p.angle)?;
-            scale_in_place(&mut wrapped, r.angle_to_deg);
+        let angle_column = input.f64_column(&p.angle)?;
+        let load_angle = || -> Result<Cow<'_, [f64]>, StageError> {
+            // Degrees already (the usual case): borrowed, not copied.
+            let wrapped = if r.angle_to_deg == 1.0 {
+                Cow::Borrowed(&*angle_column)
+            } else {
+                let mut v = angle_column.to_vec();
+                scale_in_place(&mut v, r.angle_to_deg);
+                Cow::Owned(v)
+            };
             if let Some(k) = first_non_finite(&wrapped) {
                 return Err(StageError::data(format!(
                     "column `{}` is not finite at row {k}",
