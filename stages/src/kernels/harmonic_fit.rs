@@ -14,6 +14,8 @@
 // the inlining they would run the baseline code inside those copies.
 #![allow(clippy::inline_always)]
 
+use std::sync::Arc;
+
 use nalgebra::{DMatrix, DVector};
 
 use super::phasor::unit_phasors;
@@ -32,13 +34,14 @@ pub struct HarmonicSums {
     pub channels: usize,
     pub count: usize,
     /// The harmonics the sums serve (sorted, each `1..=kmax`); any subset can be solved.
-    harmonics: Vec<u32>,
-    /// The `j >= 1` of the angle sums the harmonics need (sorted).
-    trig_orders: Vec<usize>,
-    /// `[sum cos j phi, sum sin j phi]` for `j = 0..=2 kmax` (zero where not needed).
+    /// Shared by all the sums of one fit (a 5-hour record has 3000 revolutions).
+    harmonics: Arc<[u32]>,
+    /// The `j >= 1` of the angle sums the harmonics need (sorted), shared likewise.
+    trig_orders: Arc<[usize]>,
+    /// `[sum cos j phi, sum sin j phi]` for `j = 0`, then for each of `trig_orders`: only
+    /// the sums the harmonics need are kept (a sparse set up to `k = 84` needs 10 of 169).
     trig: Vec<f64>,
-    /// Per channel: `sum y`, then `sum y cos k phi, sum y sin k phi` for `k = 1..=kmax`
-    /// (zero for the `k` not among the harmonics).
+    /// Per channel: `sum y`, then `sum y cos k phi, sum y sin k phi` for each of `harmonics`.
     proj: Vec<f64>,
     /// Per channel: `sum y^2` (for the residual variance).
     square: Vec<f64>,
@@ -80,11 +83,11 @@ impl HarmonicSums {
             kmax,
             channels,
             count: 0,
-            harmonics: ks,
-            trig_orders: orders,
-            trig: vec![0.0; 2 * (2 * kmax + 1)],
-            proj: vec![0.0; channels * (1 + 2 * kmax)],
+            trig: vec![0.0; 2 * (1 + orders.len())],
+            proj: vec![0.0; channels * (1 + 2 * ks.len())],
             square: vec![0.0; channels],
+            harmonics: ks.into(),
+            trig_orders: orders.into(),
         }
     }
 
@@ -92,11 +95,14 @@ impl HarmonicSums {
     #[must_use]
     pub fn empty_like(&self) -> Self {
         Self {
+            kmax: self.kmax,
+            channels: self.channels,
             count: 0,
+            harmonics: self.harmonics.clone(),
+            trig_orders: self.trig_orders.clone(),
             trig: vec![0.0; self.trig.len()],
             proj: vec![0.0; self.proj.len()],
             square: vec![0.0; self.square.len()],
-            ..self.clone()
         }
     }
 
@@ -123,12 +129,25 @@ impl HarmonicSums {
         }
     }
 
+    /// Where the sums of order `|j|` are in `trig`.
+    fn trig_slot(&self, j: i64) -> usize {
+        let j = j.unsigned_abs() as usize;
+        if j == 0 {
+            return 0;
+        }
+        let i = self
+            .trig_orders
+            .binary_search(&j)
+            .expect("an order the harmonics need");
+        2 * (1 + i)
+    }
+
     fn cos_sum(&self, j: i64) -> f64 {
-        self.trig[2 * j.unsigned_abs() as usize]
+        self.trig[self.trig_slot(j)]
     }
 
     fn sin_sum(&self, j: i64) -> f64 {
-        let s = self.trig[2 * j.unsigned_abs() as usize + 1];
+        let s = self.trig[self.trig_slot(j) + 1];
         if j < 0 { -s } else { s }
     }
 
@@ -147,16 +166,19 @@ impl HarmonicSums {
         let mut ata = DMatrix::zeros(p, p);
         let mut atb = DVector::zeros(p);
         ata[(0, 0)] = self.count as f64;
-        let base = channel * (1 + 2 * self.kmax);
+        let base = channel * (1 + 2 * self.harmonics.len());
         atb[0] = self.proj[base];
         for (i, &k) in ks.iter().enumerate() {
             let k = i64::from(k);
             let (ci, si) = (1 + 2 * i, 2 + 2 * i);
             ata[(0, ci)] = self.cos_sum(k);
             ata[(0, si)] = self.sin_sum(k);
-            let ku = k as usize;
-            atb[ci] = self.proj[base + 2 * ku - 1];
-            atb[si] = self.proj[base + 2 * ku];
+            let h = self
+                .harmonics
+                .binary_search(&(k as u32))
+                .expect("checked above");
+            atb[ci] = self.proj[base + 1 + 2 * h];
+            atb[si] = self.proj[base + 2 + 2 * h];
             for (j, &l) in ks.iter().enumerate().skip(i) {
                 let l = i64::from(l);
                 let (cj, sj) = (1 + 2 * j, 2 + 2 * j);
@@ -426,8 +448,8 @@ fn accumulate_portable(
     sums: &mut HarmonicSums,
     scratch: &mut HarmonicScratch,
 ) {
-    let kmax = sums.kmax;
-    let stride = 1 + 2 * kmax;
+    let stride = 1 + 2 * sums.harmonics.len();
+    let trig_orders = sums.trig_orders.clone();
     let mut per_channel = Vec::with_capacity(columns.len());
     let mut ys: Vec<&[f64]> = Vec::with_capacity(columns.len());
     for start in (0..phi.len()).step_by(BLOCK) {
@@ -443,9 +465,10 @@ fn accumulate_portable(
             sums.proj[c * stride] += s;
             sums.square[c] += q;
         }
-        for &j in &sums.trig_orders {
+        for (slot, &j) in trig_orders.iter().enumerate() {
             let stepping = scratch.approach(block, j);
-            let with = if sums.harmonics.binary_search(&(j as u32)).is_ok() {
+            let harmonic = sums.harmonics.binary_search(&(j as u32)).ok();
+            let with = if harmonic.is_some() {
                 ys.as_slice()
             } else {
                 &[]
@@ -459,11 +482,13 @@ fn accumulate_portable(
                 group_sums(false, c1, s1, cr, ci, group, &mut per_channel);
             }
             scratch.order = j;
-            sums.trig[2 * j] += t[0];
-            sums.trig[2 * j + 1] += t[1];
-            for (c, p) in per_channel.iter().enumerate() {
-                sums.proj[c * stride + 2 * j - 1] += p[0];
-                sums.proj[c * stride + 2 * j] += p[1];
+            sums.trig[2 * (1 + slot)] += t[0];
+            sums.trig[2 * (1 + slot) + 1] += t[1];
+            if let Some(h) = harmonic {
+                for (c, p) in per_channel.iter().enumerate() {
+                    sums.proj[c * stride + 1 + 2 * h] += p[0];
+                    sums.proj[c * stride + 2 + 2 * h] += p[1];
+                }
             }
         }
     }
