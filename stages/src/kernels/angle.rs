@@ -49,47 +49,85 @@ pub fn unwrap_in_place(time: &[f64], angle: &mut Vec<f64>, period: f64) {
 }
 
 /// [`unwrap`] by deciding the turns of every row (`out` is cleared, `angle` not empty).
+///
+/// The decision for row k needs only the reported steps and the previous decision
+/// (predicted - candidate = previous unwrapped step * time ratio - reported step). It is first
+/// made for every row as if the previous row had not wrapped, with no dependence between rows,
+/// in parallel; then remade in order only for the rows after a wrap (a few per turn of the
+/// table, which are all a walk in order has to visit); then every row gets the sum of the
+/// turns before it, in parallel stretches that each start from the sum at their first row.
+/// The additions are those of one walk over all the rows, in the same order, so the bits are
+/// too (tested against that walk).
 fn unwrap_by_turns(time: &[f64], angle: &[f64], period: f64, out: &mut Vec<f64>) {
     let n = angle.len();
     let per_period = 1.0 / period;
-    // The decision for row k needs only the reported steps and the previous decision
-    // (predicted - candidate = previous unwrapped step * time ratio - reported step). It is
-    // first made for every row as if the previous row had not wrapped, with no dependence
-    // between rows (so the loop pipelines), and then remade in order for the rows after a
-    // wrap, once a turn at most.
+    let step = |k: usize| angle[k] - angle[k - 1];
+    let ratio = |k: usize| (time[k] - time[k - 1]) / (time[k - 1] - time[k - 2]);
     // Row 1 has no previous rate: a step of more than half a period is a wrap.
-    out.reserve(n);
-    out.push(0.0);
-    if n >= 2 {
-        out.push(rounding::nearest((angle[0] - angle[1]) * per_period));
-    }
-    for k in 2..n {
-        let previous = angle[k - 1] - angle[k - 2];
-        let reported = angle[k] - angle[k - 1];
-        let ratio = (time[k] - time[k - 1]) / (time[k - 1] - time[k - 2]);
-        out.push(rounding::nearest(
-            (previous * ratio - reported) * per_period,
-        ));
-    }
-    // `out` holds the turns; now the unwrapped angles, in place.
+    out.clear();
+    out.par_extend((0..n).into_par_iter().map(|k| match k {
+        0 => 0.0,
+        1 => rounding::nearest((angle[0] - angle[1]) * per_period),
+        _ => rounding::nearest((step(k - 1) * ratio(k) - step(k)) * per_period),
+    }));
+    let tentative_wraps: Vec<usize> = out
+        .par_iter()
+        .enumerate()
+        .filter(|&(_, &t)| t != 0.0)
+        .map(|(k, _)| k)
+        .collect();
+    // The rows whose final turns are not zero, with the sum of the turns up to them (times
+    // the period); the last of them with its turns, whose successor is remade.
+    let mut wraps: Vec<(usize, f64)> = Vec::new();
+    let mut last_wrap: Option<(usize, f64)> = None;
+    let mut next = 0;
     let mut offset = 0.0;
-    let mut previous_turns = 0.0;
-    out[0] = angle[0];
-    for k in 1..n {
-        let mut turns = out[k];
-        if previous_turns != 0.0 {
-            let previous_step = angle[k - 1] - angle[k - 2] + period * previous_turns;
-            let ratio = (time[k] - time[k - 1]) / (time[k - 1] - time[k - 2]);
-            turns =
-                rounding::nearest((previous_step * ratio - (angle[k] - angle[k - 1])) * per_period);
+    loop {
+        let after = last_wrap.map(|(r, _)| r + 1).filter(|&r| r < n);
+        let k = match (after, tentative_wraps.get(next)) {
+            (Some(a), Some(&z)) => a.min(z),
+            (Some(a), None) => a,
+            (None, Some(&z)) => z,
+            (None, None) => break,
+        };
+        while tentative_wraps.get(next).is_some_and(|&z| z <= k) {
+            next += 1;
         }
-        if turns != 0.0 {
+        let turns = match last_wrap {
+            Some((r, previous_turns)) if r + 1 == k => {
+                let previous_step = step(k - 1) + period * previous_turns;
+                rounding::nearest((previous_step * ratio(k) - step(k)) * per_period)
+            }
+            _ => out[k],
+        };
+        if turns == 0.0 {
+            last_wrap = None;
+        } else {
             offset += period * turns;
+            wraps.push((k, offset));
+            last_wrap = Some((k, turns));
         }
-        previous_turns = turns;
-        out[k] = angle[k] + offset;
     }
+    out[..]
+        .par_chunks_mut(UNWRAP_STRETCH)
+        .enumerate()
+        .for_each(|(c, part)| {
+            let start = c * UNWRAP_STRETCH;
+            let mut w = wraps.partition_point(|w| w.0 < start);
+            let mut offset = if w == 0 { 0.0 } else { wraps[w - 1].1 };
+            for (j, o) in part.iter_mut().enumerate() {
+                let k = start + j;
+                if wraps.get(w).is_some_and(|x| x.0 == k) {
+                    offset = wraps[w].1;
+                    w += 1;
+                }
+                *o = if k == 0 { angle[0] } else { angle[k] + offset };
+            }
+        });
 }
+
+/// Rows per parallel task of [`unwrap_by_turns`].
+const UNWRAP_STRETCH: usize = 1 << 16;
 
 /// True when every decision of [`unwrap`] is certainly "no turn": each step and its
 /// prediction from the previous one are under half a period apart with a margin far above
@@ -194,6 +232,77 @@ pub fn wrap_in_turn(x: f64, turn: f64) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The sequential walk [`unwrap_by_turns`] must match to the bit: each row's turns decided
+    /// in order from the previous row's, and the turns summed row by row.
+    fn unwrap_one_walk(time: &[f64], angle: &[f64], period: f64) -> Vec<f64> {
+        let n = angle.len();
+        let per_period = 1.0 / period;
+        let mut out = vec![angle[0]];
+        let (mut offset, mut previous_turns) = (0.0, 0.0);
+        for k in 1..n {
+            let previous_step = if k >= 2 {
+                angle[k - 1] - angle[k - 2] + period * previous_turns
+            } else {
+                0.0
+            };
+            let turns = if k == 1 {
+                rounding::nearest((angle[0] - angle[1]) * per_period)
+            } else {
+                let ratio = (time[k] - time[k - 1]) / (time[k - 1] - time[k - 2]);
+                rounding::nearest((previous_step * ratio - (angle[k] - angle[k - 1])) * per_period)
+            };
+            if turns != 0.0 {
+                offset += period * turns;
+            }
+            previous_turns = turns;
+            out.push(angle[k] + offset);
+        }
+        out
+    }
+
+    #[test]
+    fn turns_decided_in_parallel_give_the_bits_of_one_walk() {
+        use rand::{RngExt, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(21);
+        let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        for case in 0..12 {
+            // Wrapped angles of a table turning at up to 170 deg/s (0.85 deg a row), reversing,
+            // jumping, with lost rows, over several parallel stretches.
+            let n = [1, 2, 3, 5000, 3 * UNWRAP_STRETCH + 17][case % 5];
+            let (mut t, mut a, mut rate) = (0.0, 360.0 * rng.random::<f64>(), 0.85);
+            let (mut time, mut angle) = (Vec::new(), Vec::new());
+            for _ in 0..n {
+                let lost = if rng.random::<f64>() < 0.001 {
+                    40.0
+                } else {
+                    1.0
+                };
+                if rng.random::<f64>() < 1e-4 {
+                    rate = -rate;
+                }
+                let jump = if rng.random::<f64>() < 2e-5 {
+                    720.0
+                } else {
+                    0.0
+                };
+                t += 0.005 * lost;
+                a += rate * lost + jump + 0.01 * (rng.random::<f64>() - 0.5);
+                time.push(t);
+                angle.push(a.rem_euclid(360.0));
+            }
+            if n > 0 && case % 2 == 1 {
+                angle[0] = -0.0;
+            }
+            let mut got = Vec::new();
+            unwrap_by_turns(&time, &angle, 360.0, &mut got);
+            assert_eq!(
+                bits(&got),
+                bits(&unwrap_one_walk(&time, &angle, 360.0)),
+                "case {case}"
+            );
+        }
+    }
 
     /// Regular sample times, 5 ms apart.
     fn steps(n: usize) -> Vec<f64> {

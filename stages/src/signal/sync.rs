@@ -508,14 +508,9 @@ impl Stage for SyncStage {
             let lr = l * DEG;
             (w * lr.cos(), w * lr.sin())
         });
-        let outer: Option<Vec<f64>> = match r.outer_column {
-            Some(f) => Some(
-                input
-                    .f64_values(OUTER_ANGLE_COLUMN)?
-                    .into_iter()
-                    .map(|b| b * f)
-                    .collect(),
-            ),
+        // The outer angle, borrowed, with its factor to degrees (applied where it is read).
+        let outer = match r.outer_column {
+            Some(f) => Some((input.f64_column(OUTER_ANGLE_COLUMN)?, f)),
             None => None,
         };
         let beta_const = p.outer_angle_deg.unwrap_or(0.0);
@@ -571,10 +566,11 @@ impl Stage for SyncStage {
                     "the weighted sum of the gyro columns overflows at row {row}"
                 )));
             }
-            if let (Some(outer), Some(_)) = (&outer, earth) {
+            if let (Some((outer, f)), Some(_)) = (&outer, earth) {
                 // The outer angle is locked for most records: the term changes only with it.
                 let (mut last, mut term) = (beta_const, earth_along(beta_const));
-                for (s, &beta) in inc.iter_mut().zip(outer) {
+                for (s, &b) in inc.iter_mut().zip(outer.iter()) {
+                    let beta = b * f;
                     if beta.to_bits() != last.to_bits() {
                         (last, term) = (beta, earth_along(beta));
                     }
