@@ -103,6 +103,15 @@ impl Scale {
     /// Per column: the factor from stored values to the target unit.
     /// Per column: the factor from stored values to the target unit, and the pulse weight
     /// (arcsec) of a column converted from pulses.
+    /// The planned output schema, for a run (planning succeeded on this input before).
+    fn output_schema(&self, input: &SchemaRef) -> Result<SchemaRef, StageError> {
+        Ok(self
+            .plan(std::slice::from_ref(input))
+            .map_err(|e| StageError::Internal(e.to_string()))?
+            .outputs
+            .remove(0))
+    }
+
     fn factors(&self, schema: &SchemaRef) -> Result<Vec<(f64, Option<f64>)>, PlanError> {
         let fields = numeric_columns(schema, &self.params.columns, "columns")?;
         let n = fields.len();
@@ -262,11 +271,7 @@ impl Stage for Scale {
         let factors = self
             .factors(input.schema())
             .map_err(|e| StageError::Internal(e.to_string()))?;
-        let out_schema = self
-            .plan(&[input.schema().clone()])
-            .map_err(|e| StageError::Internal(e.to_string()))?
-            .outputs
-            .remove(0);
+        let out_schema = self.output_schema(input.schema())?;
         let mut parts = input.into_column_chunks();
         for (c, &(k, _)) in self.params.columns.iter().zip(&factors) {
             const STRETCH: usize = 1 << 16;
@@ -310,17 +315,7 @@ impl Stage for Scale {
         let factors = self
             .factors(schema)
             .map_err(|e| StageError::Internal(e.to_string()))?;
-        let out_schema = self
-            .plan(
-                inputs
-                    .iter()
-                    .map(|t| t.schema().clone())
-                    .collect::<Vec<_>>()
-                    .as_slice(),
-            )
-            .map_err(|e| StageError::Internal(e.to_string()))?
-            .outputs
-            .remove(0);
+        let out_schema = self.output_schema(schema)?;
         let idx: Vec<usize> = self
             .params
             .columns
