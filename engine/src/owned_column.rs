@@ -17,6 +17,16 @@ use arrow::datatypes::{ArrowNativeType, DataType, SchemaRef};
 use crate::error::StageError;
 use crate::table::Table;
 
+/// The width in bytes of one value of a type whose values lie one after another in one buffer
+/// (numbers, dates, times), or `None` (booleans are bits, strings and lists have offsets).
+#[must_use]
+pub fn fixed_width(data_type: &DataType) -> Option<usize> {
+    match data_type {
+        DataType::Boolean => None,
+        t => t.primitive_width(),
+    }
+}
+
 /// The values of a column of fixed-width values, in a buffer no one else holds.
 #[derive(Debug)]
 pub struct OwnedValues {
@@ -34,10 +44,7 @@ impl OwnedValues {
             return Err(chunks);
         };
         let data_type = first.data_type().clone();
-        let Some(width) = data_type
-            .primitive_width()
-            .filter(|_| data_type != DataType::Boolean)
-        else {
+        let Some(width) = fixed_width(&data_type) else {
             return Err(chunks);
         };
         let datas: Vec<ArrayData> = chunks.iter().map(Array::to_data).collect();
@@ -98,7 +105,7 @@ impl OwnedValues {
     pub fn values_mut<T: ArrowNativeType>(&mut self) -> &mut [T] {
         assert_eq!(
             std::mem::size_of::<T>(),
-            self.data_type.primitive_width().unwrap_or(0),
+            fixed_width(&self.data_type).unwrap_or(0),
             "values are reinterpreted only as a type of their width"
         );
         self.buffer.typed_data_mut::<T>()
@@ -206,6 +213,11 @@ impl ColumnChunks {
         );
         self.columns[idx] = chunks;
         Ok(())
+    }
+
+    /// Puts `values`, now `f64`s ([`OwnedValues::into_f64_array`]), in column `name`'s place.
+    pub fn put_f64(&mut self, name: &str, values: OwnedValues) -> Result<(), StageError> {
+        self.put(name, &(Arc::new(values.into_f64_array()) as ArrayRef))
     }
 
     /// Puts `array` (all rows of one column) in column `name`'s place, sliced along the
@@ -361,6 +373,14 @@ mod tests {
         let f = k.into_f64_array();
         assert_eq!(f.value(0), -0.75);
         assert_eq!(f.value(8), 1.25);
+    }
+
+    #[test]
+    fn only_fixed_width_values_are_taken() {
+        assert_eq!(fixed_width(&DataType::Float64), Some(8));
+        assert_eq!(fixed_width(&DataType::UInt16), Some(2));
+        assert_eq!(fixed_width(&DataType::Boolean), None);
+        assert_eq!(fixed_width(&DataType::Utf8), None);
     }
 
     #[test]

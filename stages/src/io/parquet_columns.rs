@@ -17,16 +17,7 @@ use arrow::datatypes::DataType;
 use parquet::arrow::ProjectionMask;
 use parquet::arrow::arrow_reader::{ArrowReaderMetadata, ParquetRecordBatchReaderBuilder};
 use rayon::prelude::*;
-
-/// The width in bytes of the values of a type this module decodes, or `None` for a type it
-/// leaves to the batch-by-batch reader (booleans are bits, strings have offsets).
-#[must_use]
-pub fn fixed_width(data_type: &DataType) -> Option<usize> {
-    match data_type {
-        DataType::Boolean => None,
-        t => t.primitive_width(),
-    }
-}
+use sagnac_engine::owned_column::fixed_width;
 
 /// What decoding found instead of whole columns.
 #[derive(Debug)]
@@ -237,13 +228,5 @@ mod tests {
         let md = metadata(&path);
         let got = decode_whole_columns(&path, &md, &[0], &[DataType::Float64], 16);
         assert!(matches!(got, Err(WholeColumnsError::Nulls)), "{got:?}");
-    }
-
-    #[test]
-    fn only_fixed_width_values_are_taken() {
-        assert_eq!(fixed_width(&DataType::Float64), Some(8));
-        assert_eq!(fixed_width(&DataType::UInt16), Some(2));
-        assert_eq!(fixed_width(&DataType::Boolean), None);
-        assert_eq!(fixed_width(&DataType::Utf8), None);
     }
 }

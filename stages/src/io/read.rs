@@ -20,6 +20,7 @@ use parquet::arrow::arrow_reader::{
     ArrowReaderMetadata, ArrowReaderOptions, ParquetRecordBatchReaderBuilder,
 };
 use rayon::prelude::*;
+use sagnac_engine::owned_column::fixed_width;
 use sagnac_engine::schema::{NUMERIC, SAMPLE_RATE_KEY, UNIT_KEY, format_rate};
 use sagnac_engine::{
     CreateCtx, ExecCtx, ParamDoc, ParamError, PlanError, PortDoc, Stage, StageDoc, StageError,
@@ -28,7 +29,7 @@ use sagnac_engine::{
 use serde::Deserialize;
 
 use super::common::{extension, is_unset, show};
-use super::parquet_columns::{WholeColumnsError, decode_whole_columns, fixed_width};
+use super::parquet_columns::{WholeColumnsError, decode_whole_columns};
 
 /// Rows of the time column used to estimate (or check) the sample rate.
 const RATE_PROBE_ROWS: usize = 4096;
@@ -836,17 +837,11 @@ impl Stage for ReadStage {
         let out_schema = Arc::new(schema.project(&decode)?);
         let mut batches = Vec::new();
         // Every decoded column has its chunks at the same rows as time's.
-        for (i, time_chunk) in chunks[src.time].iter().enumerate() {
-            let columns = decode
-                .iter()
-                .map(|&k| {
-                    if k == src.time {
-                        time_chunk.clone()
-                    } else {
-                        chunks[k][i].clone()
-                    }
-                })
-                .collect();
+        // `i` picks the same piece of every decoded column, which an iterator over one
+        // column's pieces cannot.
+        #[allow(clippy::needless_range_loop)]
+        for i in 0..chunks[src.time].len() {
+            let columns = decode.iter().map(|&k| chunks[k][i].clone()).collect();
             let batch = RecordBatch::try_new(out_schema.clone(), columns)?;
             let n = batch.num_rows();
             let mut start = 0;

@@ -446,7 +446,7 @@ impl Stage for Detrend {
                 });
         }
         for (c, v) in l.columns.iter().zip(values) {
-            parts.put(c, &(Arc::new(v.into_f64_array()) as ArrayRef))?;
+            parts.put_f64(c, v)?;
         }
         let residual = parts.into_table(residual_schema)?;
 
@@ -511,7 +511,7 @@ mod tests {
 
     use super::*;
     use crate::kernels::allan::{oavar, phase_from_rate};
-    use crate::signal::test_stage::{run_stage, run_stage_owned};
+    use crate::signal::test_stage::{f64_bits, run_stage, run_stage_owned};
 
     /// A table `time, g, other` at `fs` Hz (rows at `time[k]`), `g` in deg/h.
     fn table(time: &[f64], g: &[f64], fs: f64, revolution: Option<&[u32]>) -> Table {
@@ -767,13 +767,7 @@ mod tests {
         let (owned, _) = run_stage_owned(&factory(), params, vec![input]).unwrap();
         let residual = owned[0].f64_column("g").unwrap();
         assert!(std::ptr::eq(residual.as_ptr(), signal), "written in place");
-        let bits = |t: &Table| -> Vec<u64> {
-            t.f64_values("g")
-                .unwrap()
-                .iter()
-                .map(|v| v.to_bits())
-                .collect()
-        };
+        let bits = |t: &Table| f64_bits(t, "g");
         assert_eq!(bits(&owned[0]), bits(&copied[0]));
         assert_eq!(owned[0].schema(), copied[0].schema());
         assert_eq!(owned[0].f64_values("other").unwrap(), vec![1.5; time.len()]);

@@ -100,9 +100,6 @@ pub struct Scale {
 }
 
 impl Scale {
-    /// Per column: the factor from stored values to the target unit.
-    /// Per column: the factor from stored values to the target unit, and the pulse weight
-    /// (arcsec) of a column converted from pulses.
     /// The planned output schema, for a run (planning succeeded on this input before).
     fn output_schema(&self, input: &SchemaRef) -> Result<SchemaRef, StageError> {
         Ok(self
@@ -112,6 +109,8 @@ impl Scale {
             .remove(0))
     }
 
+    /// Per column: the factor from stored values to the target unit, and the pulse weight
+    /// (arcsec) of a column converted from pulses.
     fn factors(&self, schema: &SchemaRef) -> Result<Vec<(f64, Option<f64>)>, PlanError> {
         let fields = numeric_columns(schema, &self.params.columns, "columns")?;
         let n = fields.len();
@@ -276,21 +275,20 @@ impl Stage for Scale {
         for (c, &(k, _)) in self.params.columns.iter().zip(&factors) {
             const STRETCH: usize = 1 << 16;
             let chunks = match parts.take(c)? {
-                Ok(mut v) if v.data_type() == &DataType::Int64 => {
-                    v.values_mut::<i64>().par_chunks_mut(STRETCH).for_each(|s| {
-                        for x in s {
-                            // The f64 bits of the scaled count, over the count.
-                            *x = (*x as f64 * k).to_bits().cast_signed();
-                        }
-                    });
-                    parts.put(c, &(Arc::new(v.into_f64_array()) as ArrayRef))?;
-                    continue;
-                }
-                Ok(mut v) if v.data_type() == &DataType::Float64 => {
-                    v.values_mut::<f64>()
-                        .par_chunks_mut(STRETCH)
-                        .for_each(|s| s.iter_mut().for_each(|x| *x *= k));
-                    parts.put(c, &(Arc::new(v.into_f64_array()) as ArrayRef))?;
+                Ok(mut v) if matches!(v.data_type(), DataType::Int64 | DataType::Float64) => {
+                    if v.data_type() == &DataType::Int64 {
+                        v.values_mut::<i64>().par_chunks_mut(STRETCH).for_each(|s| {
+                            for x in s {
+                                // The f64 bits of the scaled count, over the count.
+                                *x = (*x as f64 * k).to_bits().cast_signed();
+                            }
+                        });
+                    } else {
+                        v.values_mut::<f64>()
+                            .par_chunks_mut(STRETCH)
+                            .for_each(|s| s.iter_mut().for_each(|x| *x *= k));
+                    }
+                    parts.put_f64(c, v)?;
                     continue;
                 }
                 Ok(v) => vec![v.into_array()],
@@ -458,6 +456,7 @@ mod tests {
     use sagnac_engine::stage::CtxSinks;
 
     use super::*;
+    use crate::signal::test_stage::f64_bits;
 
     fn input(pulses: &[i64], weight: &str) -> Table {
         let schema = Arc::new(Schema::new_with_metadata(
@@ -505,13 +504,7 @@ mod tests {
     fn the_last_reader_scales_counts_and_rates_in_their_own_buffers_with_the_same_bits() {
         let pulses: Vec<i64> = (0..40).map(|i| (i * 37) % 11 - 5).collect();
         let params = "columns = [\"g\"]\nto = \"deg/h\"";
-        let bits = |t: &Table| -> Vec<u64> {
-            t.f64_values("g")
-                .unwrap()
-                .iter()
-                .map(|v| v.to_bits())
-                .collect()
-        };
+        let bits = |t: &Table| f64_bits(t, "g");
         // The counts are in one buffer, as `read` leaves them.
         let whole = |pulses: &[i64]| {
             let t = input(pulses, "1.5");

@@ -4,6 +4,16 @@ use arrow::datatypes::SchemaRef;
 use sagnac_engine::stage::CtxSinks;
 use sagnac_engine::{CreateCtx, ExecCtx, StageFactory, StageParams, Table, TypedFactory};
 
+/// The bits of a `Float64` column's values, to compare two outputs exactly.
+pub fn f64_bits(table: &Table, column: &str) -> Vec<u64> {
+    table
+        .f64_values(column)
+        .unwrap()
+        .iter()
+        .map(|v| v.to_bits())
+        .collect()
+}
+
 /// Runs a stage from its factory on `inputs`; returns the outputs and the warnings, then the
 /// notes prefixed `note: `.
 pub fn run_stage<P: serde::de::DeserializeOwned + 'static>(
