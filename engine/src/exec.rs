@@ -622,6 +622,65 @@ mod tests {
         );
     }
 
+    /// Hands its input on unchanged and makes a side port `rows` (its row count, column `n`);
+    /// reports (as a warning) the columns its input has.
+    #[derive(Debug)]
+    struct Tee;
+
+    impl Stage for Tee {
+        fn plan(&self, inputs: &[SchemaRef]) -> Result<StagePlan, crate::PlanError> {
+            Ok(
+                StagePlan::new(vec![inputs[0].clone(), schema("n")]).needs(vec![Needs::Columns {
+                    columns: vec![],
+                    passthrough: true,
+                }]),
+            )
+        }
+        fn run(&self, inputs: &[Table], ctx: &ExecCtx) -> Result<Vec<Table>, crate::StageError> {
+            let names: Vec<&str> = inputs[0]
+                .schema()
+                .fields()
+                .iter()
+                .map(|f| f.name().as_str())
+                .collect();
+            ctx.warn(names.join(","));
+            let n = f64_array(vec![inputs[0].num_rows() as f64]);
+            Ok(vec![
+                inputs[0].clone(),
+                Table::from_columns(schema("n"), &[n], ctx.batch_rows)?,
+            ])
+        }
+    }
+
+    #[test]
+    fn a_side_port_kept_as_a_result_does_not_make_a_stage_demand_every_input_column() {
+        let peak = Arc::new(AtomicUsize::new(0));
+        let mut reg = registry(&peak);
+        let mut tee = doc("tee", vec![], 1);
+        tee.outputs = vec![PortDoc::new("main", ""), PortDoc::new("rows", "")];
+        reg.register(TypedFactory::new(tee, |_: EmptyParams, _: &CreateCtx| {
+            Ok(Box::new(Tee) as Box<dyn Stage>)
+        }))
+        .unwrap();
+        let warnings = |text: &str| {
+            let config =
+                parse_pipeline(&SourceFile::new("t.toml", text), &[], UnsetVars::Error).unwrap();
+            let planned = plan_pipeline(config, &reg, &CreateCtx::default()).unwrap();
+            execute(&planned, &[], 4, &NoProgress)
+                .unwrap()
+                .warnings
+                .clone()
+        };
+        // `tee.rows` is a result (no one reads it); only `x` is read of what `tee` hands on.
+        let text = "version = 1\n[stages.src]\ntype = \"pair\"\n\
+            [stages.tee]\ntype = \"tee\"\ninputs = [\"src\"]\n\
+            [stages.look]\ntype = \"look\"\ninputs = [\"tee\"]\n";
+        assert_eq!(warnings(text), ["tee: x", "look: x"]);
+        // Kept whole, `tee.main` needs every column of `src`.
+        let kept = format!("{text}[results]\nkeep = [\"tee\", \"look\"]\n");
+        assert_eq!(warnings(&kept), ["tee: x,y", "look: x,y"]);
+    }
+
     /// Source with two ports, `main` and `side` (each one column `x`), that keeps a handle on
     /// `main`'s buffer so that a later stage can count who else still holds it.
     #[derive(Debug)]

@@ -337,8 +337,17 @@ fn demand(
         .iter()
         .map(|s| vec![Some(BTreeSet::new()); s.port_names.len()])
         .collect();
+    // A result is kept whole: every column of its port, by name (not `None`, "whatever the
+    // input has", which through a stage that hands columns on would make every column of that
+    // stage's input demanded because of a side port of its own, such as `detrend.trend`).
     for r in results {
-        demand[r.node][r.port] = None;
+        demand[r.node][r.port] = Some(
+            stages[r.node].plan.outputs[r.port]
+                .fields()
+                .iter()
+                .map(|f| f.name().clone())
+                .collect(),
+        );
     }
     for &node in graph.order.iter().rev() {
         let own: Vec<Option<BTreeSet<String>>> = demand[node].clone();
