@@ -98,29 +98,72 @@ pub fn angle_difference(
 ) -> usize {
     out.clear();
     out.reserve(table.len());
+    table_walk(time, table, rate, dt, |k, table_inc, d| {
+        if let Some(t) = table_inc {
+            *d += axis_increment[k] - t;
+        }
+        out.push(*d);
+    })
+}
+
+/// [`angle_difference`] written over the increments (`values[k]` becomes `d_k`), for a caller
+/// that needs the increments no more: the same sums in the same order, so the same bits.
+pub fn angle_difference_in_place(
+    time: &[f64],
+    values: &mut [f64],
+    table: &[f64],
+    rate: &[f64],
+    dt: f64,
+) -> usize {
+    table_walk(time, table, rate, dt, |k, table_inc, d| {
+        if let Some(t) = table_inc {
+            *d += values[k] - t;
+        }
+        values[k] = *d;
+    })
+}
+
+/// The rows whose time step exceeds 1.5 sample intervals: the gaps [`angle_difference`]
+/// bridges (and counts), found without the angles.
+#[must_use]
+pub fn time_gaps(time: &[f64], dt: f64) -> usize {
+    time.par_windows(2)
+        .filter(|w| w[1] - w[0] > 1.5 * dt)
+        .count()
+}
+
+/// The walk of [`angle_difference`]: `row(k, table_increment_k, &mut d)` at every row, with
+/// no increment at row 0 (where `d` is 0), bridging gaps; returns their number.
+fn table_walk(
+    time: &[f64],
+    table: &[f64],
+    rate: &[f64],
+    dt: f64,
+    mut row: impl FnMut(usize, Option<f64>, &mut f64),
+) -> usize {
     let mut gaps = 0;
     let mut d = 0.0;
-    for k in 0..table.len() {
-        if k > 0 {
-            let h = time[k] - time[k - 1];
-            let table_inc = if h > 1.5 * dt {
-                gaps += 1;
-                let at = hermite(
-                    time[k - 1],
-                    table[k - 1],
-                    rate[k - 1],
-                    time[k],
-                    table[k],
-                    rate[k],
-                    time[k] - dt,
-                );
-                table[k] - at
-            } else {
-                table[k] - table[k - 1]
-            };
-            d += axis_increment[k] - table_inc;
-        }
-        out.push(d);
+    if !table.is_empty() {
+        row(0, None, &mut d);
+    }
+    for k in 1..table.len() {
+        let h = time[k] - time[k - 1];
+        let table_inc = if h > 1.5 * dt {
+            gaps += 1;
+            let at = hermite(
+                time[k - 1],
+                table[k - 1],
+                rate[k - 1],
+                time[k],
+                table[k],
+                rate[k],
+                time[k] - dt,
+            );
+            table[k] - at
+        } else {
+            table[k] - table[k - 1]
+        };
+        row(k, Some(table_inc), &mut d);
     }
     gaps
 }
@@ -1219,6 +1262,62 @@ mod tests {
         // The rate itself is exact across the gaps (a parabola through three rows).
         for k in 20..time.len() - 20 {
             assert!((rate[k] - 30.0 * (time[k] - 0.001)).abs() < 1e-9, "{k}");
+        }
+    }
+
+    #[test]
+    fn the_difference_in_place_and_the_gap_count_are_those_of_the_row_by_row_sum() {
+        let mut rng = ChaCha8Rng::seed_from_u64(23);
+        let dt = 0.005;
+        for lost in [vec![], vec![7, 8, 9, 300], vec![0, 999]] {
+            let time: Vec<f64> = (0..1000)
+                .filter(|k| !lost.contains(k))
+                .map(|k| f64::from(k) * dt)
+                .collect();
+            let n = time.len();
+            let table: Vec<f64> = time
+                .iter()
+                .map(|&t| 20.0 * t * t + rng.random::<f64>() * 1e-4)
+                .collect();
+            let rate: Vec<f64> = time.iter().map(|&t| 40.0 * t).collect();
+            let inc: Vec<f64> = (0..n).map(|_| 0.3 + rng.random::<f64>() * 1e-3).collect();
+            // The definition, row by row: d_k = sum over j <= k of inc_j minus the table's
+            // increment over the interval row j covers (bridged by `hermite` after a gap).
+            let mut want = vec![0.0; n];
+            for k in 1..n {
+                let table_inc = if time[k] - time[k - 1] > 1.5 * dt {
+                    let (a, b) = (k - 1, k);
+                    table[b]
+                        - hermite(
+                            time[a],
+                            table[a],
+                            rate[a],
+                            time[b],
+                            table[b],
+                            rate[b],
+                            time[b] - dt,
+                        )
+                } else {
+                    table[k] - table[k - 1]
+                };
+                want[k] = want[k - 1] + (inc[k] - table_inc);
+            }
+            let mut d = Vec::new();
+            let gaps = angle_difference(&time, &inc, &table, &rate, dt, &mut d);
+            let mut in_place = inc.clone();
+            assert_eq!(
+                angle_difference_in_place(&time, &mut in_place, &table, &rate, dt),
+                gaps
+            );
+            let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&d), bits(&want), "lost {lost:?}");
+            assert_eq!(bits(&in_place), bits(&want), "lost {lost:?}");
+            // Rows 7..=9 are one gap; a lost first or last row leaves no gap inside the record.
+            let expected = match lost.len() {
+                4 => 2,
+                _ => 0,
+            };
+            assert_eq!((gaps, time_gaps(&time, dt)), (expected, expected));
         }
     }
 

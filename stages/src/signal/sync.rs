@@ -31,8 +31,9 @@ use serde::Deserialize;
 use crate::columns::{numeric_columns, unit_in};
 use crate::kernels::angle::unwrap;
 use crate::kernels::delay::{
-    RATE_HALF_WINDOW_S, angle_difference, central_rate, compensate, delay_fit_options,
-    delay_regressor, difference_against, estimate_delay, fixed_delay, rate_change_rms, rate_noise,
+    RATE_HALF_WINDOW_S, angle_difference, angle_difference_in_place, central_rate, compensate,
+    delay_fit_options, delay_regressor, difference_against, estimate_delay, fixed_delay,
+    rate_change_rms, rate_noise, time_gaps,
 };
 use crate::kernels::scan::{first_non_finite, first_not_increasing};
 use crate::kernels::simulate::{DEG, EARTH_RATE_RAD_S};
@@ -596,22 +597,23 @@ impl Stage for SyncStage {
         // stage from mapping (and zeroing) fresh memory for its later 29 MB vectors.
         drop(wrapped);
         let inc = inc?;
-        let mut d = Vec::new();
-        let gaps = angle_difference(&time, &inc, &table, &local_rate, dt, &mut d);
-        if gaps > 0 {
+        // Without gaps `d` telescopes (`d_k = sum of the gyro increments - (table_k - table_0)`),
+        // so the difference after compensation follows from it and `d` is summed over the gyro
+        // increments in their own buffer (one 29 MB vector fewer at the stage's peak); across
+        // gaps the bridging depends on the table angle, and the difference after is summed
+        // afresh from the increments, which are kept.
+        let gaps = time_gaps(&time, dt);
+        let (d, inc) = if gaps > 0 {
             ctx.warn(format!(
                 "{gaps} gaps in time (lost rows): each lost row's gyro angle is bridged with the turntable's"
             ));
-        }
-        // Without gaps `d` telescopes (`d_k = sum of the gyro increments - (table_k - table_0)`),
-        // so the difference after compensation follows from it and the gyro increments can go
-        // now, their buffer serving the compensated angle; across gaps the bridging depends on
-        // the table angle, and the difference after is summed afresh from them.
-        let inc = if gaps > 0 {
-            Some(inc)
+            let mut d = Vec::new();
+            angle_difference(&time, &inc, &table, &local_rate, dt, &mut d);
+            (d, Some(inc))
         } else {
-            drop(inc);
-            None
+            let mut d = inc;
+            angle_difference_in_place(&time, &mut d, &table, &local_rate, dt);
+            (d, None)
         };
 
         let fit_err = |e: crate::kernels::robust_ls::FitError| {
