@@ -492,18 +492,23 @@ mod tests {
         }
     }
 
+    /// The names of a table's columns, comma-separated.
+    fn column_names(table: &Table) -> String {
+        let names: Vec<&str> = table
+            .schema()
+            .fields()
+            .iter()
+            .map(|f| f.name().as_str())
+            .collect();
+        names.join(",")
+    }
+
     impl Stage for Look {
         fn plan(&self, _: &[SchemaRef]) -> Result<StagePlan, crate::PlanError> {
             Ok(reads_x())
         }
         fn run(&self, inputs: &[Table], ctx: &ExecCtx) -> Result<Vec<Table>, crate::StageError> {
-            let names: Vec<&str> = inputs[0]
-                .schema()
-                .fields()
-                .iter()
-                .map(|f| f.name().as_str())
-                .collect();
-            ctx.warn(names.join(","));
+            ctx.warn(column_names(&inputs[0]));
             Ok(vec![Table::from_columns(
                 schema("x"),
                 &[inputs[0].column("x")?],
@@ -637,13 +642,7 @@ mod tests {
             )
         }
         fn run(&self, inputs: &[Table], ctx: &ExecCtx) -> Result<Vec<Table>, crate::StageError> {
-            let names: Vec<&str> = inputs[0]
-                .schema()
-                .fields()
-                .iter()
-                .map(|f| f.name().as_str())
-                .collect();
-            ctx.warn(names.join(","));
+            ctx.warn(column_names(&inputs[0]));
             let n = f64_array(vec![inputs[0].num_rows() as f64]);
             Ok(vec![
                 inputs[0].clone(),
