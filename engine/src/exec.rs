@@ -568,17 +568,22 @@ mod tests {
         r
     }
 
+    /// Plans `text` against `reg` and runs it (batches of 4 rows).
+    fn run_with(reg: &Registry, text: &str) -> Result<RunOutput, RunError> {
+        let config =
+            parse_pipeline(&SourceFile::new("t.toml", text), &[], UnsetVars::Error).unwrap();
+        let planned = plan_pipeline(config, reg, &CreateCtx::default()).unwrap();
+        execute(&planned, &[], 4, &NoProgress)
+    }
+
     fn run(text: &str, threads: usize) -> (Result<RunOutput, RunError>, usize) {
         let peak = Arc::new(AtomicUsize::new(0));
         let reg = registry(&peak);
-        let config =
-            parse_pipeline(&SourceFile::new("t.toml", text), &[], UnsetVars::Error).unwrap();
-        let planned = plan_pipeline(config, &reg, &CreateCtx::default()).unwrap();
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
             .build()
             .unwrap();
-        let out = pool.install(|| execute(&planned, &[], 4, &NoProgress));
+        let out = pool.install(|| run_with(&reg, text));
         (out, peak.load(Ordering::SeqCst))
     }
 
@@ -661,15 +666,7 @@ mod tests {
             Ok(Box::new(Tee) as Box<dyn Stage>)
         }))
         .unwrap();
-        let warnings = |text: &str| {
-            let config =
-                parse_pipeline(&SourceFile::new("t.toml", text), &[], UnsetVars::Error).unwrap();
-            let planned = plan_pipeline(config, &reg, &CreateCtx::default()).unwrap();
-            execute(&planned, &[], 4, &NoProgress)
-                .unwrap()
-                .warnings
-                .clone()
-        };
+        let warnings = |text: &str| run_with(&reg, text).unwrap().warnings.clone();
         // `tee.rows` is a result (no one reads it); only `x` is read of what `tee` hands on.
         let text = "version = 1\n[stages.src]\ntype = \"pair\"\n\
             [stages.tee]\ntype = \"tee\"\ninputs = [\"src\"]\n\
@@ -748,12 +745,7 @@ mod tests {
                  [stages.look]\ntype = \"holders\"\ninputs = [\"a2\"]\n\
                  [results]\nkeep = [{keep}]\n"
             );
-            let config =
-                parse_pipeline(&SourceFile::new("t.toml", &*text), &[], UnsetVars::Error).unwrap();
-            let planned = plan_pipeline(config, &reg, &CreateCtx::default()).unwrap();
-            let err = execute(&planned, &[], 4, &NoProgress)
-                .unwrap_err()
-                .to_string();
+            let err = run_with(&reg, &text).unwrap_err().to_string();
             err.rsplit("held ")
                 .next()
                 .unwrap()
@@ -813,12 +805,7 @@ mod tests {
                 "version = 1\n[stages.src]\ntype = \"count\"\nparams = {{ n = 10 }}\n\
                  [stages.t]\ntype = \"taker\"\ninputs = [\"src\"]\n{rest}"
             );
-            let config =
-                parse_pipeline(&SourceFile::new("t.toml", &*text), &[], UnsetVars::Error).unwrap();
-            let planned = plan_pipeline(config, &reg, &CreateCtx::default()).unwrap();
-            let err = execute(&planned, &[], 4, &NoProgress)
-                .unwrap_err()
-                .to_string();
+            let err = run_with(&reg, &text).unwrap_err().to_string();
             err.ends_with("taken true")
         };
         assert!(taken(""), "the only reader");
