@@ -32,6 +32,10 @@ pub fn fmt_g(x: f64) -> String {
 }
 
 fn cell(col: &dyn Array, row: usize) -> String {
+    // A null (a figure not estimated) must not print as a number.
+    if col.is_null(row) {
+        return "-".to_owned();
+    }
     if let Some(f) = col.as_any().downcast_ref::<arrow::array::Float64Array>() {
         return fmt_g(f.value(row));
     }

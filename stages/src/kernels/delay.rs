@@ -222,27 +222,32 @@ pub struct DelayFit {
     pub delay_std_s: Option<f64>,
     /// The iid standard error, s (diagnostic: too small for correlated residuals).
     pub delay_std_iid_s: Option<f64>,
+    /// False when the table turned at one exact rate, so that `theta - theta_0` is `t - t_0`
+    /// times a constant and `kappa` cannot be told from `b`: it is then held at 0 and `b` is
+    /// the combination `kappa * rate + b`.
+    pub kappa_fitted: bool,
     pub fit: RobustFit,
 }
 
 impl DelayFit {
-    /// Sandwich standard error of `kappa`.
-    pub fn kappa_std(&self) -> f64 {
-        self.fit.std_err(KAPPA)
+    /// Sandwich standard error of `kappa`; `None` when it was not fitted.
+    pub fn kappa_std(&self) -> Option<f64> {
+        self.kappa_fitted.then(|| self.fit.std_err(KAPPA))
     }
 
     /// Sandwich standard error of `b`, deg/s.
     pub fn bias_std_deg_s(&self) -> f64 {
-        self.fit.std_err(BIAS)
+        self.fit
+            .std_err(if self.kappa_fitted { BIAS } else { KAPPA })
     }
 
     /// The correlation of the `kappa` and `b` estimates (sandwich covariance): near -1 at
     /// constant rate, where `theta - theta_0` and `t - t_0` are nearly proportional and only
-    /// `kappa * rate + b` is determined.
-    pub fn kappa_bias_correlation(&self) -> f64 {
+    /// `kappa * rate + b` is determined; `None` when `kappa` was not fitted.
+    pub fn kappa_bias_correlation(&self) -> Option<f64> {
         let p = self.fit.coef.len();
-        let cov = self.fit.cov[KAPPA * p + BIAS];
-        cov / (self.kappa_std() * self.bias_std_deg_s())
+        let kappa_std = self.kappa_std()?;
+        Some(self.fit.cov[KAPPA * p + BIAS] / (kappa_std * self.bias_std_deg_s()))
     }
 }
 
@@ -293,19 +298,42 @@ pub fn fit_delay(
                 delay_s: fit.coef[DELAY],
                 delay_std_s: Some(fit.std_err(DELAY)),
                 delay_std_iid_s: Some(fit.std_err_iid(DELAY)),
+                kappa_fitted: true,
                 fit,
             })
         }
         Some(tau) => {
             let y: Vec<f64> = d.iter().zip(rate).map(|(d, r)| d - tau * r).collect();
-            let fit = robust_fit(&y, 3, linear, opts)?;
+            // At one exact rate the angle is proportional to time and `kappa` drops out.
+            let (fit, kappa_fitted) = match robust_fit(&y, 3, linear, opts) {
+                Ok(fit) => (fit, true),
+                Err(FitError::Singular(_)) => (
+                    robust_fit(
+                        &y,
+                        2,
+                        |k, x| {
+                            x[OFFSET] = 1.0;
+                            x[1] = time[k] - t0;
+                        },
+                        opts,
+                    )?,
+                    false,
+                ),
+                Err(e) => return Err(e),
+            };
+            let (kappa, bias_deg_s) = if kappa_fitted {
+                (fit.coef[KAPPA], fit.coef[BIAS])
+            } else {
+                (0.0, fit.coef[1])
+            };
             Ok(DelayFit {
                 offset_deg: fit.coef[OFFSET],
-                kappa: fit.coef[KAPPA],
-                bias_deg_s: fit.coef[BIAS],
+                kappa,
+                bias_deg_s,
                 delay_s: tau,
                 delay_std_s: None,
                 delay_std_iid_s: None,
+                kappa_fitted,
                 fit,
             })
         }
@@ -940,6 +968,10 @@ pub fn rate_change_rms(time: &[f64], table: &[f64], rate: &[f64]) -> Result<f64,
     let rows: Vec<usize> = (0..rate.len()).step_by(stride).collect();
     let y: Vec<f64> = rows.iter().map(|&k| rate[k]).collect();
     let (t0, th0) = (time[0], table[0]);
+    let ols = RobustOptions {
+        huber_c: f64::INFINITY,
+        ..RobustOptions::default()
+    };
     let fit = robust_fit(
         &y,
         3,
@@ -949,12 +981,23 @@ pub fn rate_change_rms(time: &[f64], table: &[f64], rate: &[f64]) -> Result<f64,
             x[1] = table[k] - th0;
             x[2] = time[k] - t0;
         },
-        &RobustOptions {
-            huber_c: f64::INFINITY,
-            ..RobustOptions::default()
-        },
-    )?;
-    Ok(fit.residual_rms)
+        &ols,
+    );
+    match fit {
+        Ok(fit) => Ok(fit.residual_rms),
+        // At one exact rate the angle is proportional to time: the same span with one column.
+        Err(FitError::Singular(_)) => Ok(robust_fit(
+            &y,
+            2,
+            |i, x| {
+                x[0] = 1.0;
+                x[1] = time[rows[i]] - t0;
+            },
+            &ols,
+        )?
+        .residual_rms),
+        Err(e) => Err(e),
+    }
 }
 
 /// Noise of the central-difference rate, deg/s: `1.4826 MAD` of the difference of rates

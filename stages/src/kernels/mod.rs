@@ -16,5 +16,6 @@ pub mod rounding;
 pub mod scan;
 pub mod simulate;
 pub mod spectrum;
+pub mod steady;
 pub mod stretch;
 pub mod weighted_sum;

@@ -16,6 +16,7 @@ use crate::kernels::angle::{unwrap_in_place, winding, wrap_in_turn, wrap_tau};
 use crate::kernels::revolution::{Revolution, RevolutionCut, cut_revolutions};
 use crate::kernels::rounding;
 use crate::kernels::scan::first_non_finite;
+use crate::kernels::steady::{SteadyCut, SteadyOptions, Stretch, steady_revolutions};
 use crate::units::{Kind, Unit};
 
 /// What happens to rows that are in no complete revolution.
@@ -40,12 +41,47 @@ pub struct RevolutionParams {
     pub tolerance_deg: f64,
     #[serde(default)]
     pub incomplete: Incomplete,
-    #[serde(default = "default_rate_tolerance")]
-    pub rate_tolerance: f64,
+    #[serde(default)]
+    pub rate_tolerance: RateTolerance,
+    #[serde(default = "default_steady_sigmas")]
+    pub steady_sigmas: f64,
+    #[serde(default = "default_min_revolutions")]
+    pub min_revolutions: usize,
+    #[serde(default)]
+    pub stretches: Stretches,
 }
 
-fn default_rate_tolerance() -> f64 {
-    0.01
+/// Which steady stretches are kept.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Stretches {
+    /// Those at the rate (and direction) of the stretch with the most revolutions.
+    #[default]
+    OneRate,
+    /// Every steady stretch, whatever its rate.
+    All,
+}
+
+/// `rate_tolerance`: measured from the record (`"auto"`) or a fixed fraction.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(untagged)]
+pub enum RateTolerance {
+    Named(String),
+    Fixed(f64),
+}
+
+impl Default for RateTolerance {
+    fn default() -> Self {
+        Self::Named("auto".into())
+    }
+}
+
+fn default_steady_sigmas() -> f64 {
+    5.0
+}
+
+fn default_min_revolutions() -> usize {
+    3
 }
 
 fn default_angle() -> String {
@@ -63,6 +99,8 @@ fn default_tolerance() -> f64 {
 /// Output column names.
 pub const REVOLUTION: &str = "revolution";
 pub const THETA: &str = "theta";
+/// Column of `segments`: the steady stretch a revolution belongs to.
+pub const STRETCH: &str = "stretch";
 
 pub fn factory() -> TypedFactory<RevolutionParams> {
     let doc = StageDoc {
@@ -73,36 +111,58 @@ pub fn factory() -> TypedFactory<RevolutionParams> {
             ParamDoc::optional("time", "string", "\"time\"", "time column"),
             ParamDoc::optional("tolerance_deg", "float", "0.01", "backward step tolerated inside a revolution (encoder noise); a larger one is a turn back and makes the revolution incomplete").unit("deg"),
             ParamDoc::optional("incomplete", "\"drop\" | \"keep\"", "\"drop\"", "rows in no complete revolution: left out, or kept with a null `revolution`"),
-            ParamDoc::optional("rate_tolerance", "float", "0.01", "a whole revolution whose mean rate differs from the median revolution rate (absolute) by more than this fraction is unsteady (spin-up, slow-down) and treated like an incomplete one: the gyro outputs carry the table rate, so such a turn would be a step in every later stage; a large value keeps them"),
+            ParamDoc::optional("rate_tolerance", "\"auto\" | float", "\"auto\"", "a whole revolution is kept only when the table turned it at its steady rate: its period within this fraction of the median period of its stretch of adjacent revolutions. auto: `steady_sigmas` robust standard deviations of the record's own revolution-to-revolution period scatter (1.4826 MAD of consecutive relative period differences over sqrt 2: encoder noise, table jitter and rate instability together), at least the period error that moves one turn's angle by a hundredth of a pulse (0.01 w / 360 deg, w the smallest pulse weight of the file metadata, 1 arcsec without one). Each tilted gyro carries the table rate (124 713 deg/h at 60 deg/s), so a turn 1e-5 slow is a 1.2 deg/h step in its block mean: a revolution that overlaps a spin-up, slow-down or rate change by more than a sample or two is dropped, for any start angle"),
+            ParamDoc::optional("steady_sigmas", "float", "5", "with `rate_tolerance = \"auto\"`: the tolerance in robust standard deviations of the period (5: a plateau revolution of Gaussian scatter is lost with probability 6e-7)"),
+            ParamDoc::optional("stretches", "\"one_rate\" | \"all\"", "\"one_rate\"", "one_rate: only the steady stretches at the signed rate of the longest one are kept (the others are dropped and named with their times and rates): each tilted gyro's table-rate part differs between rates and directions, and a later stage that fits one constant (harmonic_fit, detrend) would see a step; all: every steady stretch (for procedures that compare rates)"),
+            ParamDoc::optional("min_revolutions", "integer", "3", "a steady stretch (adjacent revolutions, one direction, consecutive periods within the tolerance) needs this many steady revolutions; on a ramp every revolution has a new rate and none is kept. Plateau changes, pauses and reversals make separate stretches (column `stretch` of `segments`)"),
         ],
         inputs: vec![PortDoc::new("in", "a record with a time and a table-angle column")],
         optional_inputs: 0,
         outputs: vec![
             PortDoc::new("main", "the input rows (all columns unchanged) plus `revolution` and `theta`"),
-            PortDoc::new("segments", "one row per complete revolution: `revolution, start_row, end_row (exclusive), start_time, duration, mean_rate (deg/s, signed), rows, missing_rows, reversed` (rows of the input; times interpolated at the zero crossings)"),
+            PortDoc::new("segments", "one row per complete revolution: `revolution, start_row, end_row (exclusive), start_time, duration, mean_rate (deg/s, signed), rows, missing_rows, reversed, stretch` (rows of the input; times interpolated at the zero crossings; `stretch` numbers the steady stretches from 0)"),
         ],
         example: "[stages.revolution]\ntype = \"revolution\"\ninputs = [\"sync\"]\nparams = { angle = \"table_angle\" }\n".into(),
     };
     TypedFactory::new(doc, |p: RevolutionParams, _ctx: &CreateCtx| {
-        if !(p.rate_tolerance.is_finite() && p.rate_tolerance > 0.0) {
-            return Err(vec![ParamError::new(
-                "rate_tolerance",
-                "must be a positive fraction (e.g. 0.01)",
-            )]);
+        let mut errors = Vec::new();
+        let fixed = match &p.rate_tolerance {
+            RateTolerance::Named(s) if s == "auto" => None,
+            RateTolerance::Fixed(f) if f.is_finite() && *f > 0.0 => Some(*f),
+            _ => {
+                errors.push(ParamError::new(
+                    "rate_tolerance",
+                    "use \"auto\" or a positive fraction (e.g. 1e-5)",
+                ));
+                None
+            }
+        };
+        if !(p.steady_sigmas.is_finite() && p.steady_sigmas > 0.0) {
+            errors.push(ParamError::new("steady_sigmas", "must be > 0"));
+        }
+        if p.min_revolutions == 0 {
+            errors.push(ParamError::new("min_revolutions", "must be at least 1"));
         }
         if !(p.tolerance_deg.is_finite() && p.tolerance_deg >= 0.0) {
-            return Err(vec![ParamError::new(
+            errors.push(ParamError::new(
                 "tolerance_deg",
                 "must be a non-negative number of degrees",
-            )]);
+            ));
         }
-        Ok(Box::new(RevolutionStage { params: p }) as Box<dyn Stage>)
+        if !errors.is_empty() {
+            return Err(errors);
+        }
+        Ok(Box::new(RevolutionStage {
+            params: p,
+            fixed_tolerance: fixed,
+        }) as Box<dyn Stage>)
     })
 }
 
 #[derive(Debug)]
 pub struct RevolutionStage {
     params: RevolutionParams,
+    fixed_tolerance: Option<f64>,
 }
 
 fn segments_schema() -> SchemaRef {
@@ -116,6 +176,7 @@ fn segments_schema() -> SchemaRef {
         Field::new("rows", DataType::UInt64, false),
         Field::new("missing_rows", DataType::UInt64, false),
         Field::new("reversed", DataType::Boolean, false),
+        Field::new(STRETCH, DataType::UInt32, false),
     ]))
 }
 
@@ -197,44 +258,285 @@ impl Stage for RevolutionStage {
             )));
         }
         unwrap_in_place(&time, &mut theta, std::f64::consts::TAU);
-        let mut cut = cut_revolutions(&theta, &time, self.params.tolerance_deg.to_radians());
-        let unsteady = drop_unsteady(&mut cut, self.params.rate_tolerance);
-        if cut.revolutions.is_empty() {
-            return Err(StageError::data(format!(
-                "no complete revolution in {} rows: the table angle `{}` never turns a whole revolution between two crossings of zero",
-                time.len(),
-                self.params.angle
-            )));
-        }
-        report(&cut, ctx, &self.params);
-        if unsteady > 0 {
-            let (what, were) = if unsteady == 1 {
-                ("whole revolution was", "it was")
+        let whole = cut_revolutions(&theta, &time, self.params.tolerance_deg.to_radians());
+        let options = SteadyOptions {
+            sigmas: self.params.steady_sigmas,
+            floor: SteadyOptions::floor_for_pulse(smallest_pulse_arcsec(input.schema())),
+            fixed: self.fixed_tolerance,
+            min_revolutions: self.params.min_revolutions,
+        };
+        let verdict = steady_revolutions(&whole.revolutions, &options);
+        let kept = kept_stretches(&verdict, self.params.stretches);
+        let steady = SteadyRevolutions::new(&whole.revolutions, &verdict, &kept, time.len());
+        if steady.cut.revolutions.is_empty() {
+            return Err(StageError::data(if whole.revolutions.is_empty() {
+                format!(
+                    "no complete revolution in {} rows: the table angle `{}` never turns a whole revolution between two crossings of zero",
+                    time.len(),
+                    self.params.angle
+                )
             } else {
-                ("whole revolutions were", "they were")
-            };
-            ctx.warn(format!(
-                "{unsteady} {what} more than {} % off the median rate (spin-up, slow-down); {were} treated as incomplete",
-                100.0 * self.params.rate_tolerance
-            ));
+                format!(
+                    "none of the {} whole revolutions of `{}` belongs to a steady stretch of at least {} revolutions at one rate (periods within {:.2e} of each other): the table never held its rate",
+                    whole.revolutions.len(),
+                    self.params.angle,
+                    self.params.min_revolutions,
+                    verdict.tolerance
+                )
+            }));
         }
+        report(
+            &whole.revolutions,
+            &verdict,
+            &steady,
+            &time,
+            ctx,
+            &self.params,
+        );
+        let cut = steady.cut;
         let fs = sample_rate(input.schema());
         let main = self.main_table(input, &cut, &theta, ctx.batch_rows)?;
-        let segments = segments_table(&cut, &time, fs, ctx.batch_rows)?;
+        let segments = segments_table(&cut, &steady.stretch, &time, fs, ctx.batch_rows)?;
         Ok(vec![main, segments])
     }
 }
 
-fn report(cut: &RevolutionCut, ctx: &ExecCtx, p: &RevolutionParams) {
+/// The steady revolutions as a cut, with the rows left out recounted.
+struct SteadyRevolutions {
+    cut: RevolutionCut,
+    /// Per kept revolution: its steady stretch.
+    stretch: Vec<u32>,
+    /// Row ranges in no kept revolution.
+    left_out: Vec<(usize, usize)>,
+    /// Per stretch of the verdict: kept.
+    kept: Vec<bool>,
+}
+
+impl SteadyRevolutions {
+    fn new(revs: &[Revolution], verdict: &SteadyCut, kept: &[bool], rows: usize) -> Self {
+        let mut cut = RevolutionCut::default();
+        let mut stretch = Vec::new();
+        for (r, s) in revs.iter().zip(&verdict.stretch_of) {
+            if let Some(s) = s.filter(|&s| kept[s]) {
+                cut.revolutions.push(*r);
+                stretch.push(u32::try_from(s).unwrap_or(u32::MAX));
+            }
+        }
+        let mut left_out = Vec::new();
+        let mut next = 0;
+        for r in &cut.revolutions {
+            if r.start_row > next {
+                left_out.push((next, r.start_row));
+            }
+            next = r.end_row;
+        }
+        if rows > next {
+            left_out.push((next, rows));
+        }
+        cut.incomplete_rows = left_out.iter().map(|(s, e)| e - s).sum();
+        cut.incomplete_runs = left_out.len();
+        cut.reversals = cut
+            .revolutions
+            .windows(2)
+            .filter(|w| w[0].direction != w[1].direction)
+            .count();
+        Self {
+            cut,
+            stretch,
+            left_out,
+            kept: kept.to_vec(),
+        }
+    }
+}
+
+/// Signed rate of a stretch, turns/s.
+fn stretch_rate(s: &Stretch) -> f64 {
+    f64::from(s.direction) / s.period
+}
+
+/// Two stretches turn at one rate when their rates agree within three revolution tolerances.
+fn same_rate(a: &Stretch, b: &Stretch, tolerance: f64) -> bool {
+    (stretch_rate(a) / stretch_rate(b) - 1.0).abs() <= 3.0 * tolerance
+}
+
+/// Which of the verdict's stretches are kept.
+fn kept_stretches(verdict: &SteadyCut, rule: Stretches) -> Vec<bool> {
+    let stretches = &verdict.stretches;
+    match rule {
+        Stretches::All => vec![true; stretches.len()],
+        Stretches::OneRate => {
+            let size = |i: usize| verdict.stretch_of.iter().filter(|&&s| s == Some(i)).count();
+            let Some(longest) = (0..stretches.len()).max_by_key(|&i| size(i)) else {
+                return Vec::new();
+            };
+            stretches
+                .iter()
+                .map(|s| same_rate(s, &stretches[longest], verdict.tolerance))
+                .collect()
+        }
+    }
+}
+
+/// The smallest pulse weight of the file metadata (kept by `scale`), arcsec; 1 without one.
+fn smallest_pulse_arcsec(schema: &Schema) -> f64 {
+    schema
+        .metadata()
+        .get(crate::signal::scale::PULSE_WEIGHT_KEY)
+        .and_then(|t| crate::columns::PerColumn::parse_text(t))
+        .and_then(|w| w.resolve(1).ok().or_else(|| w.resolve(3).ok()))
+        .map(|w| {
+            w.into_iter()
+                .filter(|x| x.is_finite() && *x > 0.0)
+                .fold(f64::INFINITY, f64::min)
+        })
+        .filter(|w| w.is_finite())
+        .unwrap_or(1.0)
+}
+
+/// How many time ranges a warning lists before it counts the rest.
+const RANGES_SHOWN: usize = 5;
+
+fn list_ranges(ranges: &[String]) -> String {
+    let text = ranges[..ranges.len().min(RANGES_SHOWN)].join(", ");
+    if ranges.len() > RANGES_SHOWN {
+        format!("{text} and {} more", ranges.len() - RANGES_SHOWN)
+    } else {
+        text
+    }
+}
+
+fn signed_rate(r: &Revolution) -> f64 {
+    f64::from(r.direction) * 360.0 / r.duration()
+}
+
+fn report(
+    whole: &[Revolution],
+    verdict: &SteadyCut,
+    steady: &SteadyRevolutions,
+    time: &[f64],
+    ctx: &ExecCtx,
+    p: &RevolutionParams,
+) {
+    // Whole revolutions that were not steady, by runs of consecutive ones.
+    let mut runs: Vec<String> = Vec::new();
+    let mut unsteady = 0;
+    let mut i = 0;
+    while i < whole.len() {
+        if verdict.stretch_of[i].is_some() {
+            i += 1;
+            continue;
+        }
+        let first = i;
+        while i < whole.len() && verdict.stretch_of[i].is_none() {
+            i += 1;
+        }
+        unsteady += i - first;
+        let (lo, hi) = whole[first..i]
+            .iter()
+            .map(signed_rate)
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), r| {
+                (a.min(r), b.max(r))
+            });
+        let turns = if i - first == 1 { "turn" } else { "turns" };
+        let rates = if i - first == 1 {
+            format!("at {lo:.4} deg/s")
+        } else {
+            format!("at {lo:.4} to {hi:.4} deg/s")
+        };
+        runs.push(format!(
+            "{:.2}-{:.2} s ({} {turns} {rates})",
+            whole[first].start_time,
+            whole[i - 1].end_time,
+            i - first
+        ));
+    }
+    if unsteady > 0 {
+        let how = match p.rate_tolerance {
+            RateTolerance::Fixed(_) => "`rate_tolerance`".to_owned(),
+            RateTolerance::Named(_) => format!(
+                "{} x the measured period scatter {:.2e}, or the floor",
+                p.steady_sigmas, verdict.scatter
+            ),
+        };
+        let (what, were) = if unsteady == 1 {
+            ("whole revolution was", "was")
+        } else {
+            ("whole revolutions were", "were")
+        };
+        ctx.warn(format!(
+            "{unsteady} {what} not turned at a steady rate (period off its stretch's median by more than {:.2e}: {how}) and {were} dropped: {}",
+            verdict.tolerance,
+            list_ranges(&runs)
+        ));
+    }
+    let cut = &steady.cut;
     if cut.incomplete_rows > 0 {
         let what = match p.incomplete {
             Incomplete::Drop => "dropped",
             Incomplete::Keep => "kept with a null revolution",
         };
+        let at = |row: usize| time[row.min(time.len() - 1)];
+        let ranges: Vec<String> = steady
+            .left_out
+            .iter()
+            .map(|&(s, e)| format!("{:.2}-{:.2} s", at(s), at(e - 1)))
+            .collect();
         ctx.warn(format!(
-            "{} rows in {} stretches are in no complete revolution (rest, partial first/last turn, reversals) and were {what}",
-            cut.incomplete_rows, cut.incomplete_runs
+            "{} rows in {} stretch{} are in no steady whole revolution (rest, ramps, partial first/last turn, reversals) and were {what}: {}",
+            cut.incomplete_rows,
+            cut.incomplete_runs,
+            if cut.incomplete_runs == 1 { "" } else { "es" },
+            list_ranges(&ranges)
         ));
+    }
+    if verdict.stretches.len() > 1 {
+        let describe = |i: usize| {
+            let s = &verdict.stretches[i];
+            let turns: Vec<&Revolution> = (s.first..s.end)
+                .filter(|&r| verdict.stretch_of[r] == Some(i))
+                .map(|r| &whole[r])
+                .collect();
+            format!(
+                "{:.4} deg/s over {:.2}-{:.2} s ({} turns)",
+                360.0 * stretch_rate(s),
+                turns.first().map_or(f64::NAN, |r| r.start_time),
+                turns.last().map_or(f64::NAN, |r| r.end_time),
+                turns.len()
+            )
+        };
+        let (kept, dropped): (Vec<usize>, Vec<usize>) =
+            (0..verdict.stretches.len()).partition(|&i| steady.kept[i]);
+        let kept_text: Vec<String> = kept.iter().map(|&i| describe(i)).collect();
+        let text = format!(
+            "{} steady stretch{} kept: {}",
+            kept.len(),
+            if kept.len() == 1 { "" } else { "es" },
+            list_ranges(&kept_text)
+        );
+        let one_rate = kept.iter().all(|&i| {
+            same_rate(
+                &verdict.stretches[i],
+                &verdict.stretches[kept[0]],
+                verdict.tolerance,
+            )
+        });
+        if one_rate {
+            ctx.note(text);
+        } else {
+            ctx.warn(format!(
+                "{text}; they turn at different rates, so each gyro's table-rate part differs between them: a later stage that fits one constant to all of them sees a step"
+            ));
+        }
+        if !dropped.is_empty() {
+            let dropped_text: Vec<String> = dropped.iter().map(|&i| describe(i)).collect();
+            ctx.warn(format!(
+                "{} steady stretch{} at another rate or direction than the longest one {} dropped (`stretches = \"one_rate\"`): {}",
+                dropped.len(),
+                if dropped.len() == 1 { "" } else { "es" },
+                if dropped.len() == 1 { "was" } else { "were" },
+                list_ranges(&dropped_text)
+            ));
+        }
     }
     if cut.reversals > 0 {
         ctx.warn(format!(
@@ -323,37 +625,6 @@ impl RevolutionStage {
     }
 }
 
-/// Moves revolutions whose rate is off the median by more than `tolerance` (relative) to the
-/// incomplete rows; returns how many.
-fn drop_unsteady(cut: &mut RevolutionCut, tolerance: f64) -> usize {
-    let mut periods: Vec<f64> = cut.revolutions.iter().map(Revolution::duration).collect();
-    if periods.is_empty() {
-        return 0;
-    }
-    let typical = crate::kernels::spectrum::median(&mut periods);
-    let before = cut.revolutions.len();
-    let mut kept = Vec::with_capacity(before);
-    let mut previous_dropped_end: Option<usize> = None;
-    for r in cut.revolutions.drain(..) {
-        if (typical / r.duration() - 1.0).abs() <= tolerance {
-            kept.push(r);
-        } else {
-            cut.incomplete_rows += r.rows();
-            // A run of incomplete rows grows unless this turn touches one already counted.
-            let touches = previous_dropped_end == Some(r.start_row)
-                || kept
-                    .last()
-                    .is_none_or(|k: &Revolution| k.end_row != r.start_row);
-            if !touches {
-                cut.incomplete_runs += 1;
-            }
-            previous_dropped_end = Some(r.end_row);
-        }
-    }
-    cut.revolutions = kept;
-    before - cut.revolutions.len()
-}
-
 fn merge_adjacent(ranges: &[(usize, usize)]) -> Vec<(usize, usize)> {
     let mut out: Vec<(usize, usize)> = Vec::new();
     for &(s, e) in ranges {
@@ -367,6 +638,7 @@ fn merge_adjacent(ranges: &[(usize, usize)]) -> Vec<(usize, usize)> {
 
 fn segments_table(
     cut: &RevolutionCut,
+    stretch: &[u32],
     time: &[f64],
     fs: Option<f64>,
     batch_rows: usize,
@@ -409,6 +681,7 @@ fn segments_table(
                 .map(|r| r.direction != first_dir)
                 .collect::<Vec<_>>(),
         )),
+        Arc::new(UInt32Array::from(stretch.to_vec())),
     ];
     Ok(Table::from_columns(
         segments_schema(),

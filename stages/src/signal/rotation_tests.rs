@@ -28,7 +28,21 @@ pub(crate) fn run_on(params: &SimParams, stages: &str) -> (RunOutput, Truth) {
     let truth = simulate(params).unwrap().truth;
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("p.toml");
-    let sim = toml::to_string(params).unwrap();
+    // Tables and arrays of tables of the parameters (schedules) go under the stage's params.
+    let sim = toml::to_string(params)
+        .unwrap()
+        .lines()
+        .map(|l| {
+            if let Some(rest) = l.strip_prefix("[[") {
+                format!("[[stages.sim.params.{rest}")
+            } else if let Some(rest) = l.strip_prefix('[') {
+                format!("[stages.sim.params.{rest}")
+            } else {
+                l.to_owned()
+            }
+        })
+        .collect::<Vec<_>>()
+        .join("\n");
     std::fs::write(
         &file,
         format!(
@@ -136,7 +150,7 @@ fn revolutions_carry_the_true_table_angle_through_lost_rows_and_a_cut_end() {
     assert!(
         out.warnings
             .iter()
-            .any(|w| w.contains("in no complete revolution")),
+            .any(|w| w.contains("in no steady whole revolution") && w.contains("0.01-11.99 s")),
         "{:?}",
         out.warnings
     );
@@ -145,8 +159,83 @@ fn revolutions_carry_the_true_table_angle_through_lost_rows_and_a_cut_end() {
 }
 
 #[test]
+fn only_revolutions_at_the_steady_rate_are_kept_through_pauses_rate_changes_and_reversals() {
+    use crate::kernels::simulate::Segment;
+    // The reversed plateau (292 s to the end) is shorter than each 60 deg/s one (90 s).
+    let mut p = rate_biased(5, 350.0);
+    p.delay_s = 0.0;
+    p.rest_s = 2.0;
+    // Spin-up at 7.5 deg/s^2 (8 s), a pause, a plateau at 30 deg/s, a reversal.
+    p.max_accel_deg_s2 = 7.5;
+    p.inner_start_deg = 174.0;
+    p.inner_schedule = vec![
+        Segment {
+            rate_deg_s: 60.0,
+            duration_s: 90.0,
+        },
+        Segment {
+            rate_deg_s: 0.0,
+            duration_s: 10.0,
+        },
+        Segment {
+            rate_deg_s: 60.0,
+            duration_s: 90.0,
+        },
+        Segment {
+            rate_deg_s: 30.0,
+            duration_s: 60.0,
+        },
+        Segment {
+            rate_deg_s: -60.0,
+            duration_s: 0.0,
+        },
+    ];
+    let (out, truth) = run_on(
+        &p,
+        &format!("{CHAIN}\n[results]\nkeep = [\"revolution\"]\n"),
+    );
+    let seg = result(&out, "revolution.segments");
+    let starts = f64s(&seg, "start_time");
+    let durations = f64s(&seg, "duration");
+    let rates = f64s(&seg, "mean_rate");
+    // Every kept revolution lies inside a 60 deg/s plateau of the truth and turns at it (the
+    // ripple averages out over a whole turn; the encoder's 1e-4 deg rounding is all that is left).
+    let plateaus: Vec<(f64, f64)> = truth
+        .inner_profile
+        .iter()
+        .filter(|piece| piece.accel_deg_s2 == 0.0 && (piece.rate0_deg_s - 60.0).abs() < 1e-9)
+        .map(|piece| (piece.t_start_s, piece.t_end_s))
+        .collect();
+    assert_eq!(plateaus.len(), 2, "{:?}", truth.inner_profile);
+    for ((t, d), r) in starts.iter().zip(&durations).zip(&rates) {
+        assert!(
+            plateaus.iter().any(|&(a, b)| *t >= a && t + d <= b + 1e-6),
+            "revolution at {t}-{} s is outside the 60 deg/s plateaus {plateaus:?}",
+            t + d
+        );
+        assert!((r - 60.0).abs() < 1e-5, "{r}");
+    }
+    // Two stretches at 60 deg/s (about 15 revolutions each), the 30 and -60 deg/s ones dropped
+    // by name.
+    let stretch = u32s(&seg, "stretch");
+    let mut distinct = stretch.clone();
+    distinct.dedup();
+    assert_eq!(distinct.len(), 2, "{stretch:?}");
+    assert!(stretch.len() >= 26, "{}", stretch.len());
+    let warned = |what: &str| out.warnings.iter().any(|w| w.contains(what));
+    assert!(warned("another rate or direction"), "{:?}", out.warnings);
+    assert!(
+        warned("30.0000 deg/s") && warned("-60.0000 deg/s"),
+        "{:?}",
+        out.warnings
+    );
+    assert!(warned("not turned at a steady rate"), "{:?}", out.warnings);
+}
+
+#[test]
 fn keep_mode_keeps_every_row_with_a_null_revolution_outside_whole_turns() {
-    let mut p = rate_biased(4, 20.0);
+    // 5 s rest, 2 s ramp, then 5 whole revolutions: a steady stretch needs 3.
+    let mut p = rate_biased(4, 40.0);
     p.delay_s = 0.0;
     let stages = CHAIN.replace(
         "params = { angle = \"inner_angle\" }",
@@ -157,7 +246,7 @@ fn keep_mode_keeps_every_row_with_a_null_revolution_outside_whole_turns() {
         &format!("{stages}\n[results]\nkeep = [\"revolution\"]\n"),
     );
     let main = result(&out, "revolution");
-    assert_eq!(main.num_rows(), 4000);
+    assert_eq!(main.num_rows(), 8000);
     let rev = main.column("revolution").unwrap();
     assert!(rev.null_count() > 1000, "rest and partial turns are null");
 }

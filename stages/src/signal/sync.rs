@@ -64,6 +64,18 @@ impl Default for DelayParam {
     }
 }
 
+/// `fallback_delay_s`: a number of seconds, or `"metadata"` (the file's [`DELAY_KEY`]).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(untagged)]
+pub enum FallbackDelay {
+    Given(f64),
+    Named(String),
+}
+
+/// File metadata key with a turntable delay measured elsewhere, s (what `fallback_delay_s =
+/// "metadata"` applies when the record cannot show its own).
+pub const DELAY_KEY: &str = "turntable_delay_s";
+
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SyncParams {
@@ -86,7 +98,7 @@ pub struct SyncParams {
     #[serde(default)]
     pub delay: DelayParam,
     #[serde(default)]
-    pub fallback_delay_s: Option<f64>,
+    pub fallback_delay_s: Option<FallbackDelay>,
     #[serde(default = "default_min_rate_change")]
     pub min_rate_change_deg_s: f64,
     #[serde(default = "default_window")]
@@ -132,7 +144,7 @@ pub fn factory() -> TypedFactory<SyncParams> {
             ParamDoc::optional("latitude_deg", "float", "file metadata `latitude_deg`; without either no Earth rate is removed (the bias term absorbs it)", "site latitude, for the Earth rate about the axis").unit("deg"),
             ParamDoc::optional("outer_angle_deg", "float", "the `outer_angle` column if present, else 0", "outer-gimbal angle beta, for the Earth rate about the axis").unit("deg"),
             ParamDoc::optional("delay", "\"estimate\" | float", "\"estimate\"", "estimate the delay, or apply this one (seconds; positive: the angle record lags)").unit("s"),
-            ParamDoc::optional("fallback_delay_s", "float", "none (no compensation)", "delay to apply when it is not observable").unit("s"),
+            ParamDoc::optional("fallback_delay_s", "float | \"metadata\"", "none: an unobservable delay is an error", "the delay to apply when the record cannot show it (the table rate never changes: a delay at constant rate is an encoder angle offset), in seconds, or \"metadata\" for the file metadata `turntable_delay_s`; the `delay` result then says `source = given`. At constant rate the delay only shifts the phases of the rotation harmonics, which `harmonic_fit` absorbs, so 0 is a fair choice for noise figures (methods.md 12.5)").unit("s"),
             ParamDoc::optional("window_s", "float", "20", "the fit compares the angles after removing their running mean over this window, so slow drift (bias instability, temperature trend) cannot bias the delay; 0 = one global fit").unit("s"),
             ParamDoc::optional("min_rate_change_deg_s", "float", "0.01", "the delay counts as observable only if the rms change of the table rate (beyond constant rate and the linear terms) is at least this and 10 times the rate noise").unit("deg/s"),
         ],
@@ -140,7 +152,7 @@ pub fn factory() -> TypedFactory<SyncParams> {
         optional_inputs: 0,
         outputs: vec![
             PortDoc::new("main", "the input unchanged plus `table_angle` (Float64, deg): unwrapped and compensated, theta_T(t + delay) by interpolation"),
-            PortDoc::new("delay", "one row: `delay_s, delay_std_s` (s; null when not estimated), `observable`, `applied_delay_s` (s), `source` (estimated | fixed | fallback | none), `residual_rms` (arcsec), `rate_change_deg_s, rate_noise_deg_s` (deg/s), `delay_std_iid_s` (s, the iid standard error, too small for these residuals: a diagnostic), `kappa_ppm`, `bias_deg_h` (of a global fit with the delay fixed) with their standard errors `kappa_std_ppm`, `bias_std_deg_h` and `kappa_bias_correlation` (at constant rate they are nearly collinear, the correlation near -1: only `kappa * rate + bias` is well determined), `rows, gaps, downweighted`"),
+            PortDoc::new("delay", "one row: `delay_s, delay_std_s` (s; null when not estimated), `observable`, `applied_delay_s` (s), `source` (estimated | fixed | given), `residual_rms` (arcsec), `rate_change_deg_s, rate_noise_deg_s` (deg/s), `delay_std_iid_s` (s, the iid standard error, too small for these residuals: a diagnostic), `kappa_ppm`, `bias_deg_h` (of a global fit with the delay fixed) with their standard errors `kappa_std_ppm`, `bias_std_deg_h` and `kappa_bias_correlation` (at constant rate they are nearly collinear, the correlation near -1: only `kappa * rate + bias` is well determined; at one exact rate kappa is held at 0, its std and the correlation are null and bias is the combination), `rows, gaps, downweighted`"),
             PortDoc::new("difference", "for a plot, about 10 Hz: `time` (s), `before`, `after` (arcsec): the angle difference gyro - table with the fitted scale and bias terms and the mean removed, before and after compensation"),
         ],
         example: "[stages.sync]\ntype = \"sync\"\ninputs = [\"rate\"]\nparams = { columns = [\"gyro_x\", \"gyro_y\", \"gyro_z\"], angle = \"inner_angle\" }\n".into(),
@@ -188,8 +200,14 @@ pub fn factory() -> TypedFactory<SyncParams> {
         if p.outer_angle_deg.is_some_and(|b| !b.is_finite()) {
             errors.push(ParamError::new("outer_angle_deg", "must be finite"));
         }
-        if p.fallback_delay_s.is_some_and(|d| !d.is_finite()) {
-            errors.push(ParamError::new("fallback_delay_s", "must be finite"));
+        match &p.fallback_delay_s {
+            None => {}
+            Some(FallbackDelay::Given(d)) if d.is_finite() => {}
+            Some(FallbackDelay::Named(s)) if s == "metadata" => {}
+            Some(_) => errors.push(ParamError::new(
+                "fallback_delay_s",
+                format!("use a finite number of seconds or \"metadata\" (the file metadata `{DELAY_KEY}`)"),
+            )),
         }
         if !(p.window_s.is_finite() && p.window_s >= 0.0) {
             errors.push(ParamError::new("window_s", "must be >= 0 seconds"));
@@ -220,6 +238,18 @@ pub fn factory() -> TypedFactory<SyncParams> {
             weights,
         }) as Box<dyn Stage>)
     })
+}
+
+/// The delay of the file metadata [`DELAY_KEY`], s.
+fn given_delay(schema: &Schema) -> Result<f64, String> {
+    let text = schema.metadata().get(DELAY_KEY).ok_or_else(|| {
+        format!("the delay is not observable and `fallback_delay_s = \"metadata\"`, but the file has no metadata `{DELAY_KEY}`; give the delay in seconds instead")
+    })?;
+    text.trim()
+        .parse::<f64>()
+        .ok()
+        .filter(|t| t.is_finite())
+        .ok_or_else(|| format!("file metadata `{DELAY_KEY}` = `{text}` is not a delay in seconds"))
 }
 
 /// The z row of `(C_b^a)^-1`: weights of the gyro angles in the angle about the axis.
@@ -279,9 +309,9 @@ fn delay_schema() -> SchemaRef {
         nullable("delay_std_iid_s", DataType::Float64, Some("s")),
         field("kappa_ppm", DataType::Float64, Some("ppm")),
         field("bias_deg_h", DataType::Float64, Some("deg/h")),
-        field("kappa_std_ppm", DataType::Float64, Some("ppm")),
+        nullable("kappa_std_ppm", DataType::Float64, Some("ppm")),
         field("bias_std_deg_h", DataType::Float64, Some("deg/h")),
-        field("kappa_bias_correlation", DataType::Float64, None),
+        nullable("kappa_bias_correlation", DataType::Float64, None),
         Field::new("rows", DataType::UInt64, false),
         Field::new("gaps", DataType::UInt64, false),
         Field::new("downweighted", DataType::UInt64, false),
@@ -657,23 +687,34 @@ impl Stage for SyncStage {
                 "estimated",
             ),
             None => {
-                let (tau, source) = match p.fallback_delay_s {
-                    Some(t) => (t, "fallback"),
-                    None => (0.0, "none"),
-                };
-                ctx.warn(format!(
-                    "the delay is not observable: the table rate changes by {rate_change:.3e} deg/s rms beyond constant rate, below {:.3e} deg/s (a delay at constant rate is an angle offset; a spin-up or reversal in the record makes it observable); {}",
+                let why = format!(
+                    "the delay is not observable: the table rate never changes (by {rate_change:.3e} deg/s rms beyond constant rate, below the {:.3e} deg/s needed), and at one rate a delay is indistinguishable from an encoder angle offset",
                     p.min_rate_change_deg_s.max(10.0 * noise),
-                    if source == "fallback" {
-                        format!("applying `fallback_delay_s` = {tau} s")
-                    } else {
-                        "no compensation applied".to_owned()
+                );
+                let tau = match &p.fallback_delay_s {
+                    Some(FallbackDelay::Given(t)) => {
+                        ctx.warn(format!(
+                            "{why}; applying the given `fallback_delay_s` = {t} s"
+                        ));
+                        *t
                     }
-                ));
+                    Some(FallbackDelay::Named(_)) => {
+                        let t = given_delay(input.schema()).map_err(StageError::data)?;
+                        ctx.warn(format!(
+                            "{why}; applying the file metadata `{DELAY_KEY}` = {t} s"
+                        ));
+                        t
+                    }
+                    None => {
+                        return Err(StageError::data(format!(
+                            "{why}. Record a spin-up from rest or a reversal, or give the delay: param `fallback_delay_s` (seconds, or \"metadata\" for the file metadata `{DELAY_KEY}`); for noise figures 0 is fair, since the harmonic fit absorbs the phase shift it causes"
+                        )));
+                    }
+                };
                 (
                     fixed_delay(&time, &d, &table, &local_rate, dt, tau, &opts).map_err(fit_err)?,
                     false,
-                    source,
+                    "given",
                 )
             }
         };
@@ -721,9 +762,9 @@ impl Stage for SyncStage {
             }])),
             f64_array(vec![fit.kappa * 1e6]),
             f64_array(vec![fit.bias_deg_s * 3600.0]),
-            f64_array(vec![fit.kappa_std() * 1e6]),
+            Arc::new(Float64Array::from(vec![fit.kappa_std().map(|k| k * 1e6)])),
             f64_array(vec![fit.bias_std_deg_s() * 3600.0]),
-            f64_array(vec![fit.kappa_bias_correlation()]),
+            Arc::new(Float64Array::from(vec![fit.kappa_bias_correlation()])),
             Arc::new(UInt64Array::from(vec![n as u64])),
             Arc::new(UInt64Array::from(vec![gaps as u64])),
             Arc::new(UInt64Array::from(vec![fit.fit.downweighted as u64])),
@@ -820,6 +861,25 @@ mod tests {
             .downcast_ref::<BooleanArray>()
             .unwrap()
             .value(0)
+    }
+
+    fn source(t: &Table) -> String {
+        let col = t.column("source").unwrap();
+        col.as_any()
+            .downcast_ref::<StringArray>()
+            .unwrap()
+            .value(0)
+            .to_owned()
+    }
+
+    fn with_metadata(t: &Table, metadata: arrow::datatypes::Metadata) -> Table {
+        let schema = Arc::new(t.schema().as_ref().clone().with_metadata(metadata));
+        let batches = t
+            .batches()
+            .iter()
+            .map(|b| b.clone().with_schema(schema.clone()).unwrap())
+            .collect();
+        Table::new(schema, batches).unwrap()
     }
 
     fn rows(t: &Table, from: usize) -> Table {
@@ -950,23 +1010,34 @@ mod tests {
     }
 
     #[test]
-    fn a_record_without_a_change_of_rate_reports_no_delay() {
+    fn a_record_without_a_change_of_rate_says_why_and_goes_on_only_with_a_given_delay() {
         let (rec, _) = scaled(&sim(2, 60.0));
         // Rows after the spin-up (5 s rest + 2 s ramp): the record starts mid-rotation.
         let cropped = rows(&rec, 1600);
-        let (out, warnings) = run_stage(&factory(), "", std::slice::from_ref(&cropped)).unwrap();
+        let err = run_stage(&factory(), "", std::slice::from_ref(&cropped)).unwrap_err();
+        assert!(
+            err.contains("not observable")
+                && err.contains("never changes")
+                && err.contains("fallback_delay_s"),
+            "{err}"
+        );
+        // The given delay is applied instead, and marked as given.
+        let (out, warnings) = run_stage(
+            &factory(),
+            "fallback_delay_s = 0.002",
+            std::slice::from_ref(&cropped),
+        )
+        .unwrap();
         let delay = &out[1];
         assert!(!flag(delay, "observable"));
         assert_eq!(value(delay, "delay_s"), None);
         assert_eq!(value(delay, "delay_std_s"), None);
-        assert_eq!(value(delay, "applied_delay_s"), Some(0.0));
         assert!(value(delay, "rate_change_deg_s").unwrap() < 0.01);
+        assert_eq!(source(delay), "given");
         assert!(
             warnings.iter().any(|w| w.contains("not observable")),
             "{warnings:?}"
         );
-        // The fallback delay is applied instead.
-        let (out, _) = run_stage(&factory(), "fallback_delay_s = 0.002", &[cropped]).unwrap();
         assert_eq!(value(&out[1], "applied_delay_s"), Some(0.002));
         let time = out[0].f64_values("time").unwrap();
         let raw = out[0].f64_values("inner_angle").unwrap();
@@ -975,6 +1046,36 @@ mod tests {
         let k = time.len() / 2;
         let shift = (comp[k] - raw[k]).rem_euclid(360.0);
         assert!((shift - 0.12).abs() < 2e-4, "{shift}");
+        // From the file metadata, or an error naming the key when it is missing.
+        let err = run_stage(
+            &factory(),
+            "fallback_delay_s = \"metadata\"",
+            std::slice::from_ref(&cropped),
+        )
+        .unwrap_err();
+        assert!(err.contains(DELAY_KEY), "{err}");
+        let mut md = cropped.schema().metadata().clone();
+        md.insert(DELAY_KEY.to_owned(), "0.0015".to_owned());
+        let tagged = with_metadata(&cropped, md);
+        let (out, _) = run_stage(&factory(), "fallback_delay_s = \"metadata\"", &[tagged]).unwrap();
+        assert_eq!(value(&out[1], "applied_delay_s"), Some(0.0015));
+        assert_eq!(source(&out[1]), "given");
+    }
+
+    #[test]
+    fn one_exact_rate_from_the_first_row_is_not_a_singular_fit() {
+        // No rest, no spin-up, no ripple, no encoder rounding: the table angle is exactly
+        // proportional to time, so the scale term cannot be told from the bias.
+        let mut p = sim(5, 60.0);
+        p.rate_ripple = Some(Vec::new());
+        p.encoder_resolution_deg = 0.0;
+        let (rec, _) = scaled(&p);
+        let cropped = rows(&rec, 1600);
+        let (out, _) = run_stage(&factory(), "fallback_delay_s = 0.0", &[cropped]).unwrap();
+        let delay = &out[1];
+        assert!(!flag(delay, "observable"));
+        assert_eq!(value(delay, "applied_delay_s"), Some(0.0));
+        assert!(value(delay, "bias_std_deg_h").unwrap().is_finite());
     }
 
     #[test]
