@@ -134,13 +134,25 @@ const PARAMS: &[(&str, &str, &str, &str)] = &[
         "rest_s",
         "float",
         "s",
-        "rest at the start before any motion",
+        "rest at the start before any motion (whole samples; 0 = the first ramp starts at t = 0)",
     ),
     (
         "max_accel_deg_s2",
         "float",
         "deg/s^2",
-        "table acceleration of the ramps",
+        "table acceleration of the ramps (mean acceleration of a trapezoidal ramp): a ramp lasts the rate change over it, rounded up to whole samples",
+    ),
+    (
+        "spin_up_s",
+        "float",
+        "s",
+        "duration of the inner axis's first ramp, from rest to its first non-zero rate (whole samples); later ramps keep max_accel_deg_s2; 0 = a rate step, with rest_s = 0 the table is at speed from the first row and before it",
+    ),
+    (
+        "ramp_shape",
+        "\"uniform\" | \"trapezoidal\"",
+        "",
+        "ramps of both axes: uniform = constant acceleration; trapezoidal = jerk-limited, the acceleration rising linearly over the first third (a staircase of up to 10 constant steps on sample boundaries), holding 1.5 x the mean, falling over the last third; same duration and end rate",
     ),
     ("inner_start_deg", "float", "deg", "inner angle at t = 0"),
     (
@@ -153,7 +165,7 @@ const PARAMS: &[(&str, &str, &str, &str)] = &[
         "inner_schedule",
         "[{ rate_deg_s, duration_s }]",
         "",
-        "inner-axis rate schedule (overrides inner_rate_deg_s)",
+        "inner-axis rate schedule after the rest (overrides inner_rate_deg_s): each entry ramps to its rate, then holds it for duration_s; rate 0 = a pause, a negative rate = a reversal; the last rate holds to the end",
     ),
     (
         "outer_angle_deg",
@@ -180,6 +192,18 @@ const PARAMS: &[(&str, &str, &str, &str)] = &[
         "reported angles are rounded to it",
     ),
     ("encoder_noise_deg", "float", "deg", "white encoder noise"),
+    (
+        "table_jitter_arcsec",
+        "float",
+        "arcsec",
+        "turntable angle jitter, a real inner-axis motion the gyros and the encoder both see: rms of a first-order Gauss-Markov angle (sampled exactly at the sample instants, linear between); 0 = off",
+    ),
+    (
+        "table_jitter_tau_s",
+        "float",
+        "s",
+        "correlation time of the table jitter",
+    ),
     ("accelerometers", "bool", "", "write acc_x/y/z columns"),
     (
         "acc_vrw_ug_rthz",
@@ -208,14 +232,24 @@ const PARAMS: &[(&str, &str, &str, &str)] = &[
     ),
 ];
 
+/// Default texts of the optional parameters whose `None` is not a mode default.
+const NONE_DEFAULTS: &[(&str, &str)] = &[("spin_up_s", "none (from max_accel_deg_s2)")];
+
 fn param_docs() -> Vec<ParamDoc> {
     let defaults = toml::Table::try_from(SimParams::default()).unwrap_or_default();
     PARAMS
         .iter()
         .map(|(name, ty, unit, doc)| {
-            let default = defaults
-                .get(*name)
-                .map_or_else(|| "mode default".to_owned(), ToString::to_string);
+            let default = defaults.get(*name).map_or_else(
+                || {
+                    NONE_DEFAULTS
+                        .iter()
+                        .find(|(n, _)| n == name)
+                        .map_or("mode default", |(_, d)| d)
+                        .to_owned()
+                },
+                ToString::to_string,
+            );
             let p = ParamDoc::optional(name, ty, &default, doc);
             if unit.is_empty() { p } else { p.unit(unit) }
         })
@@ -291,5 +325,21 @@ mod tests {
             );
         }
         assert_eq!(keys.len(), PARAMS.len());
+    }
+
+    #[test]
+    fn defaults_are_shown_as_written_or_described() {
+        let docs = param_docs();
+        let get = |n: &str| {
+            docs.iter()
+                .find(|d| d.name == n)
+                .and_then(|d| d.default.clone())
+                .unwrap()
+        };
+        assert_eq!(get("spin_up_s"), "none (from max_accel_deg_s2)");
+        assert_eq!(get("arw_deg_rth"), "mode default");
+        assert_eq!(get("ramp_shape"), "\"uniform\"");
+        assert_eq!(get("table_jitter_arcsec"), "0.0");
+        assert_eq!(get("table_jitter_tau_s"), "0.02");
     }
 }

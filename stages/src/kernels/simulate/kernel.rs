@@ -2,6 +2,7 @@
 //! chunk's white-noise streams.
 
 use super::geometry::{C_B_A, mat_vec};
+use super::jitter::TableJitter;
 use super::noise::{normal, purpose, stream};
 use super::trajectory::{Profile, RippleModel};
 
@@ -11,6 +12,8 @@ pub(super) struct Ctx {
     pub(super) inner: Profile,
     pub(super) outer: Profile,
     pub(super) ripple: RippleModel,
+    /// Inner-axis angle jitter (real motion), if on.
+    pub(super) jitter: Option<TableJitter>,
     pub(super) w_enu: [f64; 3],
     pub(super) g: f64,
     /// `diag(1/S) C_b^a K M`: body angle (rad) -> pulses.
@@ -262,7 +265,10 @@ impl Ctx {
         let half_back = (0.5 * dt / self.thermal_tau).exp();
         let mut e_end = 1.0;
         let ripple_on = !self.ripple.is_empty();
-        // Ripple angle at the start of the current row.
+        let jitter = self.jitter.as_ref();
+        // The inner angle departs from its nominal profile by the ripple and the jitter.
+        let moved = ripple_on || jitter.is_some();
+        // Ripple plus jitter angle at the start of the current row.
         let mut rip0 = 0.0;
         for j in 0..n {
             let row = (start + j) as u64;
@@ -272,16 +278,29 @@ impl Ctx {
             if !self.outer.is_static {
                 to.advance(&self.outer, row, dt);
             }
-            // Rate ripple: theta = theta_nom + delta(theta_nom). Its increment over the row is
-            // exactly delta(t1) - delta(t0); inside the row delta is interpolated linearly
-            // (it only rotates the Earth-rate and harmonic arguments by ~1e-5 rad).
-            let (rip1, rip_rate) = if ripple_on {
+            // Rate ripple and jitter: theta = theta_nom + delta(theta_nom) + j(t). Their
+            // increment over the row is exactly delta(t1) - delta(t0) + j[row + 1] - j[row];
+            // inside the row both are interpolated linearly (the jitter is linear there by
+            // construction; the ripple only rotates the Earth-rate and harmonic arguments by
+            // ~1e-5 rad).
+            let (rip1, rip_rate) = if moved {
                 if j == 0 {
-                    let cs = ti.cs_at(OFF_START);
-                    rip0 = self.ripple.eval_cs(cs.0, cs.1, 0.0).0;
+                    if ripple_on {
+                        let cs = ti.cs_at(OFF_START);
+                        rip0 = self.ripple.eval_cs(cs.0, cs.1, 0.0).0;
+                    }
+                    if let Some(jt) = jitter {
+                        rip0 += jt.at_row(row);
+                    }
                 }
-                let cs = ti.cs_at(OFF_END);
-                let r1 = self.ripple.eval_cs(cs.0, cs.1, 0.0).0;
+                let mut r1 = 0.0;
+                if ripple_on {
+                    let cs = ti.cs_at(OFF_END);
+                    r1 = self.ripple.eval_cs(cs.0, cs.1, 0.0).0;
+                }
+                if let Some(jt) = jitter {
+                    r1 += jt.at_row(row + 1);
+                }
                 (r1, (r1 - rip0) * inv_dt)
             } else {
                 (0.0, 0.0)
@@ -297,7 +316,7 @@ impl Ctx {
                     Some(k) => (ti.cs_at(k), ti.rate_at(&self.inner, k, dt), ti.offs[k]),
                     None => (ti.cs, ti.w, 0.0),
                 };
-                if ripple_on {
+                if moved {
                     let d = rip0 + (x + 0.5) * (rip1 - rip0);
                     let (sd, cd) = small_sin_cos(d);
                     cs = cmul(cs, (cd, sd));
@@ -397,7 +416,7 @@ impl Ctx {
                 }
             }
             // Turntable record at t1 - delay.
-            let th_in = if enc_fast {
+            let mut th_in = if enc_fast {
                 let th = ti.th + ti.off_d[OFF_ENC];
                 if ripple_on {
                     let cs = ti.cs_at(OFF_ENC);
@@ -410,6 +429,9 @@ impl Ctx {
                 let (thn, wn) = self.inner.eval(te, ti.piece);
                 thn + self.ripple.eval(thn, wn).0
             };
+            if let Some(jt) = jitter {
+                th_in += jt.at_position((row + 1) as f64 - self.delay * inv_dt);
+            }
             let mut ang_in = th_in * RAD_TO_DEG;
             if self.enc_noise > 0.0 {
                 ang_in += self.enc_noise * normal(&mut rng_e);

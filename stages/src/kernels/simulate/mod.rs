@@ -7,7 +7,10 @@
 //! * Each counter starts at a random fraction `phase_i` in `[0, 1)` of a pulse (from the seed):
 //!   `N_cum,i(t_k) = floor(phase_i + theta_acc,i(t_k) / S_i)`, `N_cum,i(0) = 0`.
 //! * Turntable angles of row `n` are the true table angles at `time[n] - delay_s` (plus encoder
-//!   noise), rounded to the encoder resolution and wrapped to `[0, 360)`.
+//!   noise), rounded to the encoder resolution and wrapped to `[0, 360)`. The true inner angle
+//!   is the nominal profile plus the rate ripple plus the table jitter (a real motion, see
+//!   [`jitter`]); before `t = 0` the axes keep their first rate (at rest unless the record
+//!   starts at speed).
 //! * Periodic errors are `amp * sin(k theta + phase)` with `theta` the true table angle.
 //! * The output is bit-identical for a given seed whatever the thread count.
 //!
@@ -15,8 +18,8 @@
 //! 1. Body rate `omega_ib^b = (beta_dot cos theta, -beta_dot sin theta, theta_dot) + C_n^b omega_ie^n`
 //!    (`C_b^n = R_x(beta) R_z(theta)`, ENU), specific force `C_n^b (0, 0, g)`, both integrated by
 //!    3-point Gauss-Legendre; table profiles are piecewise quadratic with breakpoints on sample
-//!    boundaries, so the table-rate part is exact. The rate ripple enters as the exact angle
-//!    difference `delta(t1) - delta(t0)`.
+//!    boundaries, so the table-rate part is exact. The rate ripple and the table jitter enter
+//!    as the exact angle differences `delta(t1) - delta(t0)` and `j(t1) - j(t0)`.
 //! 2. b' errors `K M dtheta^b + eps dt`, then the real gyros `C_b^a`.
 //! 3. Per real gyro: bias, temperature trend, periodic errors (midpoint value times
 //!    `sinc(k theta_dot dt / 2)`, exact at constant rate), bias instability and rate random walk
@@ -26,10 +29,13 @@
 //! 5. Rows listed in `dropped_rows` (and random drops) are removed last: their pulses are lost.
 
 pub mod geometry;
+pub mod jitter;
 mod kernel;
 pub mod noise;
 pub mod trajectory;
 
+#[cfg(test)]
+mod motion_tests;
 #[cfg(test)]
 mod tests;
 
@@ -44,12 +50,13 @@ pub use geometry::{
     ARCSEC, C_B_A, DEG, DEG_PER_H, DEG_PER_H_RTH, DEG_PER_RTH, EARTH_RATE_RAD_S, MICRO_G,
     earth_rate_on_gyros_deg_h, earth_rate_on_gyros_rotating_mean_deg_h, normal_gravity,
 };
-pub use trajectory::{ProfilePiece, Ripple, Segment};
+pub use jitter::TableJitter;
+pub use trajectory::{ProfilePiece, RampShape, Ripple, STAIR_STEPS, Segment};
 
 use geometry::{earth_rate_enu, km_matrix, mat_mul, mat_vec};
 use kernel::{AccCtx, ChunkOut, Ctx, SLOW_STEP};
 use noise::{Quantiser, normal, purpose, stream};
-use trajectory::{Profile, RippleModel};
+use trajectory::{Profile, RampSpec, RippleModel};
 
 /// Rows per parallel work unit. Fixed (not derived from the thread count) so that the random
 /// streams, and therefore the output, do not depend on the thread count.
@@ -168,8 +175,17 @@ pub struct SimParams {
     pub bprime_bias_deg_h: [f64; 3],
     /// Rest at the start of the record before any motion, s (whole samples). Default 5.
     pub rest_s: f64,
-    /// Maximum table acceleration of the ramps, deg/s^2. Default 30.
+    /// Maximum (mean, for trapezoidal ramps) table acceleration of the ramps, deg/s^2: a ramp
+    /// lasts the rate change over it, rounded up to whole samples. Default 30.
     pub max_accel_deg_s2: f64,
+    /// Duration of the inner axis's first ramp (the spin-up from rest to the first non-zero
+    /// rate), s, rounded to whole samples: its mean acceleration is that rate over it. Default
+    /// `None`: from `max_accel_deg_s2` like every other ramp. `Some(0)` is a rate step; with
+    /// `rest_s = 0` the table is at speed from the first row and before it.
+    pub spin_up_s: Option<f64>,
+    /// Shape of every ramp of both axes: `uniform` (default, constant acceleration) or
+    /// `trapezoidal` (jerk-limited staircase, see [`RampShape`]).
+    pub ramp_shape: RampShape,
     /// Inner angle at t = 0, deg. Default 0.
     pub inner_start_deg: f64,
     /// Unidirectional inner rate after the rest and a spin-up, deg/s; 0 (default) = at rest.
@@ -187,6 +203,11 @@ pub struct SimParams {
     pub encoder_resolution_deg: f64,
     /// White encoder noise std, deg. Default 0.
     pub encoder_noise_deg: f64,
+    /// Turntable angle jitter, a real inner-axis motion seen by the gyros and the encoder:
+    /// steady-state rms of a first-order Gauss-Markov angle, arcsec. Default 0 (off).
+    pub table_jitter_arcsec: f64,
+    /// Correlation time of the table jitter, s. Default 0.02.
+    pub table_jitter_tau_s: f64,
     /// Write accelerometer columns. Default true.
     pub accelerometers: bool,
     /// Velocity random walk per accelerometer, micro-g/sqrt(Hz). Default 5.
@@ -231,6 +252,8 @@ impl Default for SimParams {
             bprime_bias_deg_h: [0.0; 3],
             rest_s: 5.0,
             max_accel_deg_s2: 30.0,
+            spin_up_s: None,
+            ramp_shape: RampShape::Uniform,
             inner_start_deg: 0.0,
             inner_rate_deg_s: 0.0,
             inner_schedule: Vec::new(),
@@ -239,6 +262,8 @@ impl Default for SimParams {
             delay_s: 0.001,
             encoder_resolution_deg: 1e-4,
             encoder_noise_deg: 0.0,
+            table_jitter_arcsec: 0.0,
+            table_jitter_tau_s: 0.02,
             accelerometers: true,
             acc_vrw_ug_rthz: 5.0,
             acc_quantum_m_s: 1e-5,
@@ -288,7 +313,19 @@ pub struct Truth {
     pub delay_s: f64,
     pub encoder_resolution_deg: f64,
     pub encoder_noise_deg: f64,
-    /// Nominal inner-axis profile (before rate ripple).
+    /// Table jitter rms, arcsec (0 = none); its series is [`Recording::table_jitter`].
+    #[serde(default)]
+    pub table_jitter_arcsec: f64,
+    /// Table jitter correlation time, s.
+    #[serde(default)]
+    pub table_jitter_tau_s: f64,
+    /// Inner-axis first-ramp duration as given (`None` = from the acceleration); the ramp
+    /// actually built is in `inner_profile`.
+    #[serde(default)]
+    pub spin_up_s: Option<f64>,
+    #[serde(default)]
+    pub ramp_shape: RampShape,
+    /// Nominal inner-axis profile (before rate ripple and jitter).
     pub inner_profile: Vec<ProfilePiece>,
     pub outer_profile: Vec<ProfilePiece>,
     /// Earth-rate projection per gyro at rest at the start angles, deg/h.
@@ -306,40 +343,39 @@ pub struct Truth {
 }
 
 impl Truth {
-    /// True (ripple included, not delayed, not quantised, unwrapped) inner angle at `t`, deg.
+    /// Nominal plus ripple (not delayed, not quantised, unwrapped) inner angle at `t`, deg:
+    /// the true angle when the table jitter is off. The jitter is a random series too long for
+    /// the truth metadata; [`Recording::inner_angle_deg_at`] adds it.
     pub fn inner_angle_deg_at(&self, t: f64) -> f64 {
-        let p = piece_at(&self.inner_profile, t);
-        let u = if t < 0.0 && p.start_row == 0 {
-            0.0
-        } else {
-            t - p.t_start_s
-        };
-        let rate = if t < 0.0 && p.start_row == 0 {
-            0.0
-        } else {
-            p.rate0_deg_s + p.accel_deg_s2 * u
-        };
-        let nom = (p.angle0_deg + u * (p.rate0_deg_s + 0.5 * p.accel_deg_s2 * u)) * DEG;
+        let (nom, rate) = profile_at(&self.inner_profile, t);
+        let (nom, rate) = (nom * DEG, rate * DEG);
         let rip = RippleModel::new(&self.rate_ripple, self.params.inner_start_deg * DEG);
-        (nom + rip.eval(nom, rate * DEG).0) / DEG
+        (nom + rip.eval(nom, rate).0) / DEG
     }
 
     /// True (not delayed, unwrapped) outer angle at `t`, deg.
     pub fn outer_angle_deg_at(&self, t: f64) -> f64 {
-        let p = piece_at(&self.outer_profile, t);
-        if t < 0.0 && p.start_row == 0 {
-            return p.angle0_deg;
-        }
-        let u = t - p.t_start_s;
-        p.angle0_deg + u * (p.rate0_deg_s + 0.5 * p.accel_deg_s2 * u)
+        profile_at(&self.outer_profile, t).0
     }
 }
 
-fn piece_at(pieces: &[ProfilePiece], t: f64) -> ProfilePiece {
+/// Angle (deg) and rate (deg/s) of a profile at `t`; before the record the first piece's start
+/// rate holds without acceleration (see [`ProfilePiece`]).
+fn profile_at(pieces: &[ProfilePiece], t: f64) -> (f64, f64) {
     let i = pieces
         .partition_point(|p| p.t_start_s <= t)
         .saturating_sub(1);
-    pieces[i]
+    let p = pieces[i];
+    let u = t - p.t_start_s;
+    let a = if t < 0.0 && i == 0 {
+        0.0
+    } else {
+        p.accel_deg_s2
+    };
+    (
+        p.angle0_deg + u * (p.rate0_deg_s + 0.5 * a * u),
+        p.rate0_deg_s + a * u,
+    )
 }
 
 /// A simulated recording: plain columns in the recording-format units.
@@ -360,6 +396,19 @@ pub struct Recording {
     /// `latitude_deg`, `description`.
     pub metadata: Vec<(String, String)>,
     pub truth: Truth,
+    /// The injected table jitter (inner axis), if on.
+    pub table_jitter: Option<TableJitter>,
+}
+
+impl Recording {
+    /// True (ripple and jitter included, not delayed, not quantised, unwrapped) inner angle at
+    /// `t`, deg.
+    pub fn inner_angle_deg_at(&self, t: f64) -> f64 {
+        let base = self.truth.inner_angle_deg_at(t);
+        self.table_jitter
+            .as_ref()
+            .map_or(base, |j| base + j.angle_deg_at(t))
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -478,9 +527,21 @@ fn validate(p: &SimParams) -> Result<(), SimError> {
     if moving && !(p.max_accel_deg_s2.is_finite() && p.max_accel_deg_s2 > 0.0) {
         return Err(invalid("max_accel_deg_s2 must be > 0 when the table moves"));
     }
+    if let Some(s) = p.spin_up_s {
+        nonneg("spin_up_s", &[s])?;
+    }
     finite("delay_s", &[p.delay_s])?;
     nonneg("encoder_resolution_deg", &[p.encoder_resolution_deg])?;
     nonneg("encoder_noise_deg", &[p.encoder_noise_deg])?;
+    nonneg("table_jitter_arcsec", &[p.table_jitter_arcsec])?;
+    if !(p.table_jitter_tau_s.is_finite() && p.table_jitter_tau_s > 0.0) {
+        return Err(invalid("table_jitter_tau_s must be > 0"));
+    }
+    if p.table_jitter_arcsec > 0.0 && p.delay_s.abs() > p.duration_s {
+        return Err(invalid(
+            "delay_s must not exceed duration_s in magnitude when table_jitter_arcsec > 0",
+        ));
+    }
     nonneg("acc_vrw_ug_rthz", &[p.acc_vrw_ug_rthz])?;
     nonneg("acc_quantum_m_s", &[p.acc_quantum_m_s])?;
     finite("acc_bias_ug", &p.acc_bias_ug)?;
@@ -592,20 +653,40 @@ pub fn simulate(params: &SimParams) -> Result<Recording, SimError> {
     } else {
         p.inner_schedule.clone()
     };
+    let outer_ramps = RampSpec {
+        max_accel_deg_s2: p.max_accel_deg_s2,
+        shape: p.ramp_shape,
+        first_ramp_s: None,
+    };
+    let inner_ramps = RampSpec {
+        first_ramp_s: p.spin_up_s,
+        ..outer_ramps
+    };
     let inner = Profile::build(
         p.inner_start_deg,
         p.rest_s,
         &inner_segments,
-        p.max_accel_deg_s2,
+        &inner_ramps,
         fs,
     );
     let outer = Profile::build(
         p.outer_angle_deg,
         p.rest_s,
         &p.outer_schedule,
-        p.max_accel_deg_s2,
+        &outer_ramps,
         fs,
     );
+    // Sequential, before the chunk-parallel kernel: independent of the thread count.
+    let jitter = (p.table_jitter_arcsec > 0.0).then(|| {
+        TableJitter::generate(
+            p.table_jitter_arcsec * ARCSEC,
+            p.table_jitter_tau_s,
+            fs,
+            rows,
+            p.delay_s,
+            p.seed,
+        )
+    });
 
     let s_rad = p.pulse_weight_arcsec.map(|s| s * ARCSEC);
     let gamma = p.misalignment_arcsec.map(|g| g * ARCSEC);
@@ -657,6 +738,7 @@ pub fn simulate(params: &SimParams) -> Result<Recording, SimError> {
         inner,
         outer,
         ripple: RippleModel::new(&ripple, p.inner_start_deg * DEG),
+        jitter,
         w_enu: earth_rate_enu(p.latitude_deg),
         g,
         gyro_map,
@@ -848,6 +930,10 @@ pub fn simulate(params: &SimParams) -> Result<Recording, SimError> {
         delay_s: p.delay_s,
         encoder_resolution_deg: p.encoder_resolution_deg,
         encoder_noise_deg: p.encoder_noise_deg,
+        table_jitter_arcsec: p.table_jitter_arcsec,
+        table_jitter_tau_s: p.table_jitter_tau_s,
+        spin_up_s: p.spin_up_s,
+        ramp_shape: p.ramp_shape,
         inner_profile: ctx.inner.truth(fs, run_s),
         outer_profile: ctx.outer.truth(fs, run_s),
         earth_rate_at_rest_deg_h: earth_rate_on_gyros_deg_h(
@@ -876,6 +962,7 @@ pub fn simulate(params: &SimParams) -> Result<Recording, SimError> {
         temperature_degc: temp,
         metadata,
         truth,
+        table_jitter: ctx.jitter,
     })
 }
 

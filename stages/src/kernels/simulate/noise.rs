@@ -3,7 +3,7 @@
 //! Every random number comes from a `ChaCha8` stream keyed by the seed and selected by a
 //! stream id (`purpose << 40 | index`), so the output does not depend on the thread count:
 //! chunk-parallel work uses one stream per fixed-size chunk, sequential work (Gauss-Markov,
-//! rate random walk, quantisation) one stream per sensor.
+//! rate random walk, quantisation) one stream per sensor, the table jitter one stream.
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -23,6 +23,8 @@ pub(crate) mod purpose {
     pub const GYRO_SLOW: u64 = 5;
     /// Random dropped rows.
     pub const DROPS: u64 = 6;
+    /// Turntable angle jitter (one sequential stream).
+    pub const TABLE_JITTER: u64 = 7;
 }
 
 pub(crate) fn stream(seed: u64, purpose: u64, index: u64) -> ChaCha8Rng {

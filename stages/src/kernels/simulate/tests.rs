@@ -4,7 +4,7 @@ use super::geometry::{mat_mul, mat_vec, transpose};
 use super::*;
 
 /// All stochastic and systematic errors off, negligible quantisation.
-fn noise_free(duration_s: f64) -> SimParams {
+pub(super) fn noise_free(duration_s: f64) -> SimParams {
     SimParams {
         seed: 7,
         duration_s,
@@ -22,7 +22,7 @@ fn noise_free(duration_s: f64) -> SimParams {
 }
 
 /// Cumulative angle per gyro (arcsec) from the pulses: exact i64 sums times the weight.
-fn cumulative_arcsec(rec: &Recording) -> [Vec<f64>; 3] {
+pub(super) fn cumulative_arcsec(rec: &Recording) -> [Vec<f64>; 3] {
     std::array::from_fn(|i| {
         let s = rec.truth.pulse_weight_arcsec[i];
         let mut n: i64 = 0;
@@ -36,7 +36,7 @@ fn cumulative_arcsec(rec: &Recording) -> [Vec<f64>; 3] {
     })
 }
 
-fn total_arcsec(rec: &Recording) -> [f64; 3] {
+pub(super) fn total_arcsec(rec: &Recording) -> [f64; 3] {
     std::array::from_fn(|i| {
         rec.gyro[i].iter().sum::<i64>() as f64 * rec.truth.pulse_weight_arcsec[i]
     })

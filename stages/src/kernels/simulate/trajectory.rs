@@ -1,15 +1,17 @@
 //! Turntable axis profiles: rest, then trapezoidal rate segments whose breakpoints fall on
-//! sample boundaries (methods.md sections 1.5 and 9).
+//! sample boundaries (methods.md sections 1.5 and 9). Every piece has a constant
+//! acceleration, so the angle is piecewise quadratic and the kernel integrates it exactly.
 
 use serde::{Deserialize, Serialize};
 
 use super::geometry::DEG;
 
-/// One entry of a rate schedule: ramp (at most `max_accel_deg_s2`, a whole number of
-/// samples long) from the previous rate to `rate_deg_s`, then hold it for `duration_s`
-/// (rounded to whole samples; the ramp is not part of `duration_s`). After the last segment
-/// the axis keeps its rate to the end of the record, so the last `duration_s` only matters
-/// for later segments (0 is fine).
+/// One entry of a rate schedule: ramp (mean acceleration at most `max_accel_deg_s2`, a whole
+/// number of samples long, shaped by [`RampShape`]) from the previous rate to `rate_deg_s`,
+/// then hold it for `duration_s` (rounded to whole samples; the ramp is not part of
+/// `duration_s`). After the last segment the axis keeps its rate to the end of the record, so
+/// the last `duration_s` only matters for later segments (0 is fine). A segment of rate 0 is
+/// a pause, a negative rate a reversal.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Segment {
@@ -18,8 +20,10 @@ pub struct Segment {
 }
 
 /// One polynomial piece of an axis angle: `angle(t) = angle0 + rate0 u + accel u^2 / 2`,
-/// `u = t - t_start`, valid on `[t_start, t_end)`. The first piece also holds for `t < 0`
-/// (the axis is at rest before the record), the last one beyond `t_end`.
+/// `u = t - t_start`, valid on `[t_start, t_end)`. The last piece also holds beyond `t_end`.
+/// Before the record (`t < 0`) the axis keeps the first piece's `rate0_deg_s` without
+/// acceleration: at rest when the record starts at rest or with a ramp, at constant rate when
+/// it starts at speed (`rest_s = 0`, `spin_up_s = 0`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct ProfilePiece {
     /// Sample index of the piece start (`t_start = start_row / fs`).
@@ -41,6 +45,40 @@ pub(crate) struct Piece {
     pub a: f64,
 }
 
+/// How a ramp changes the rate between two schedule rates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RampShape {
+    /// Constant acceleration over the whole ramp.
+    #[default]
+    Uniform,
+    /// Jerk-limited: the acceleration rises linearly over the first third of the ramp, holds
+    /// its peak over the middle third and falls linearly over the last third (peak 1.5 times
+    /// the uniform ramp's acceleration, same duration, same end rate). The linear rise and
+    /// fall are staircases of at most [`STAIR_STEPS`] constant-acceleration pieces on sample
+    /// boundaries, each at the mean of the linear acceleration over its samples, so the rate
+    /// gained on each third is exactly that of the linear edge. Ramps shorter than 3 samples
+    /// are uniform.
+    Trapezoidal,
+}
+
+/// Constant-acceleration steps per rising or falling edge of a trapezoidal ramp (fewer when
+/// the edge is shorter than this many samples). Ten steps keep the acceleration within 5 % of
+/// the peak of the linear edge while keeping the profile a few dozen pieces long.
+pub const STAIR_STEPS: u64 = 10;
+
+/// How an axis ramps between schedule rates.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct RampSpec {
+    /// Mean acceleration of a ramp, deg/s^2: its duration is the rate change over this,
+    /// rounded up to whole samples.
+    pub max_accel_deg_s2: f64,
+    pub shape: RampShape,
+    /// Duration of the first ramp (from rest), s, rounded to whole samples; `None` = from
+    /// `max_accel_deg_s2`. 0 is a rate step (with no rest: at speed from before the record).
+    pub first_ramp_s: Option<f64>,
+}
+
 #[derive(Debug, Clone)]
 pub(crate) struct Profile {
     pub pieces: Vec<Piece>,
@@ -54,51 +92,32 @@ impl Profile {
         start_deg: f64,
         rest_s: f64,
         segments: &[Segment],
-        max_accel_deg_s2: f64,
+        ramp: &RampSpec,
         fs: f64,
     ) -> Self {
         let dt = 1.0 / fs;
-        let a_max = max_accel_deg_s2 * DEG;
+        let a_max = ramp.max_accel_deg_s2 * DEG;
         let mut pieces: Vec<Piece> = Vec::new();
         let mut k: u64 = 0;
         let mut th = start_deg * DEG;
         let mut w = 0.0;
-        let push = |pieces: &mut Vec<Piece>, k0: u64, th0: f64, w0: f64, a: f64| {
-            if let Some(last) = pieces.last_mut()
-                && last.k0 == k0
-            {
-                *last = Piece {
-                    k0,
-                    t0: k0 as f64 * dt,
-                    th0,
-                    w0,
-                    a,
-                };
-                return;
-            }
-            pieces.push(Piece {
-                k0,
-                t0: k0 as f64 * dt,
-                th0,
-                w0,
-                a,
-            });
-        };
-        push(&mut pieces, 0, th, 0.0, 0.0);
+        push_piece(&mut pieces, dt, 0, th, 0.0, 0.0);
         k += (rest_s * fs).round() as u64;
+        let mut first_ramp = ramp.first_ramp_s;
         for seg in segments {
             let target = seg.rate_deg_s * DEG;
             let dw = target - w;
             if dw != 0.0 {
-                let n = ((dw.abs() / a_max * fs) - 1e-9).ceil().max(1.0) as u64;
-                let tr = n as f64 * dt;
-                let a = dw / tr;
-                push(&mut pieces, k, th, w, a);
-                th += w * tr + 0.5 * a * tr * tr;
+                // The first ramp starts from rest: every earlier segment had rate 0.
+                let n = match first_ramp.take() {
+                    Some(s) => (s * fs).round() as u64,
+                    None => ((dw.abs() / a_max * fs) - 1e-9).ceil().max(1.0) as u64,
+                };
+                th = push_ramp(&mut pieces, dt, k, th, w, target, n, ramp.shape);
                 w = target;
                 k += n;
             }
-            push(&mut pieces, k, th, w, 0.0);
+            push_piece(&mut pieces, dt, k, th, w, 0.0);
             let hold = (seg.duration_s * fs).round().max(0.0) as u64;
             th += w * hold as f64 * dt;
             k += hold;
@@ -136,8 +155,9 @@ impl Profile {
     pub fn eval_local(&self, i: usize, u: f64) -> (f64, f64) {
         let p = &self.pieces[i];
         if i == 0 && u < 0.0 {
-            // At rest before the record starts (the first piece is the rest piece).
-            return (p.th0, 0.0);
+            // Before the record the axis keeps the first piece's start rate: 0 (at rest) unless
+            // the record starts at speed.
+            return (p.th0 + p.w0 * u, p.w0);
         }
         (p.th0 + u * (p.w0 + 0.5 * p.a * u), p.w0 + p.a * u)
     }
@@ -168,6 +188,89 @@ impl Profile {
             })
             .collect()
     }
+}
+
+/// Appends a constant-acceleration piece starting at sample `k0`; a piece at the same sample
+/// as the last one replaces it (a zero-length rest or hold).
+fn push_piece(pieces: &mut Vec<Piece>, dt: f64, k0: u64, th0: f64, w0: f64, a: f64) {
+    let piece = Piece {
+        k0,
+        t0: k0 as f64 * dt,
+        th0,
+        w0,
+        a,
+    };
+    match pieces.last_mut() {
+        Some(last) if last.k0 == k0 => *last = piece,
+        _ => pieces.push(piece),
+    }
+}
+
+/// Appends the pieces of an `n`-sample ramp from rate `w` to `target` (rad/s) starting at
+/// sample `k` and angle `th`; returns the angle at its end. `n = 0` is a rate step (no piece).
+#[allow(clippy::too_many_arguments)]
+fn push_ramp(
+    pieces: &mut Vec<Piece>,
+    dt: f64,
+    k: u64,
+    th: f64,
+    w: f64,
+    target: f64,
+    n: u64,
+    shape: RampShape,
+) -> f64 {
+    if n == 0 {
+        return th;
+    }
+    let dw = target - w;
+    if shape == RampShape::Uniform || n < 3 {
+        let tr = n as f64 * dt;
+        let a = dw / tr;
+        push_piece(pieces, dt, k, th, w, a);
+        // Same association as the hold: th += (increment).
+        return th + (w * tr + 0.5 * a * tr * tr);
+    }
+    let steps = trapezoid_steps(n);
+    // Rate gained: A dt (n1 / 2 + n2 + n1 / 2) with the edge steps at the mean of the linear
+    // edge (see `trapezoid_steps`), hence the peak acceleration A.
+    let n1 = (n as f64 / 3.0).round() as u64;
+    let peak = dw / ((n - n1) as f64 * dt);
+    let (mut k, mut th, mut w) = (k, th, w);
+    let last = steps.len() - 1;
+    for (i, &(len, frac)) in steps.iter().enumerate() {
+        let tr = len as f64 * dt;
+        // The last step lands on the target rate exactly (to rounding of one division).
+        let a = if i == last {
+            (target - w) / tr
+        } else {
+            peak * frac
+        };
+        push_piece(pieces, dt, k, th, w, a);
+        th += w * tr + 0.5 * a * tr * tr;
+        w += a * tr;
+        k += len;
+    }
+    th
+}
+
+/// Steps `(samples, acceleration / peak)` of an `n`-sample trapezoidal ramp (`n >= 3`):
+/// edges of `n1 = round(n / 3)` samples, a hold of `n - 2 n1`. An edge is cut at the sample
+/// boundaries `b_i = round(i n1 / m)`, `m = min(n1, STAIR_STEPS)`, and each step takes the
+/// mean of the linear edge over it, `(b_i + b_(i+1)) / (2 n1)` rising, one minus that falling,
+/// so an edge gains `peak * n1 / 2` samples' worth of rate whatever the staircase.
+pub(crate) fn trapezoid_steps(n: u64) -> Vec<(u64, f64)> {
+    let n1 = (n as f64 / 3.0).round() as u64;
+    let n2 = n - 2 * n1;
+    let m = n1.min(STAIR_STEPS);
+    let bounds: Vec<u64> = (0..=m).map(|i| (2 * i * n1 + m) / (2 * m)).collect();
+    let mean = |i: usize| (bounds[i] + bounds[i + 1]) as f64 / (2 * n1) as f64;
+    let edge = |i: usize| bounds[i + 1] - bounds[i];
+    let mut steps: Vec<(u64, f64)> = (0..m as usize).map(|i| (edge(i), mean(i))).collect();
+    if n2 > 0 {
+        steps.push((n2, 1.0));
+    }
+    steps.extend((0..m as usize).map(|i| (edge(i), 1.0 - mean(i))));
+    steps
 }
 
 /// Turntable rate ripple (a real input rate seen by all gyros):
