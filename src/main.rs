@@ -93,7 +93,8 @@ enum Command {
     },
     /// Write a simulated recording (Parquet or CSV) with its truth in the file metadata.
     Simulate {
-        /// A preset: `dithered` (2 h at rest) or `rate_biased` (5 h at 60 deg/s).
+        /// A preset: `dithered` (2 h at rest), `dithered_5h`, `rate_biased` (5 h at 60 deg/s) or
+        /// `lab_rate_biased` (2 h at 60 deg/s: 1.6" pulses, 3 ms delay, 8 s spin-up from 174 deg).
         #[arg(long, default_value = "dithered")]
         preset: String,
         /// Set a simulator parameter: `--set seed=7` (see `sagnac stages simulate`).

@@ -7,7 +7,7 @@ use std::process::ExitCode;
 use sagnac_engine::config::value_from_text;
 use sagnac_engine::diagnostic::did_you_mean;
 use sagnac_stages::io::recording::recording_table;
-use sagnac_stages::kernels::simulate::{Mode, SimParams, simulate};
+use sagnac_stages::kernels::simulate::{Mode, RampShape, SimParams, simulate};
 
 /// File metadata key holding the truth JSON in a simulated Parquet recording.
 pub const TRUTH_KEY: &str = "truth";
@@ -35,12 +35,34 @@ pub fn preset(name: &str) -> Option<SimParams> {
             // record then measures the sum, not N. `--set bias_instability_deg_h=[...]` adds it.
             p.bias_instability_deg_h = [0.0; 3];
         }
+        "lab_rate_biased" => {
+            // Issue 17's recordings from another simulator: 2 h at 200 Hz, 1.6" pulses,
+            // ARW 0.001 deg/sqrt(h), a 3 ms delay, 2 s rest, an 8 s uniform spin-up to
+            // 60 deg/s from 174 deg (so the first whole revolution after the spin-up begins
+            // inside the ramp); the mode's harmonics, ripple and temperature trend.
+            p.mode = Mode::RateBiased;
+            p.duration_s = 7200.0;
+            p.sample_rate_hz = 200.0;
+            p.pulse_weight_arcsec = [1.6; 3];
+            p.arw_deg_rth = Some([0.001; 3]);
+            p.delay_s = 0.003;
+            p.rest_s = 2.0;
+            p.spin_up_s = Some(8.0);
+            p.ramp_shape = RampShape::Uniform;
+            p.inner_start_deg = 174.0;
+            p.inner_rate_deg_s = 60.0;
+            // No bias instability, as in `rate_biased`: 0.002 deg/h would outweigh the ARW's
+            // Allan deviation beyond a few minutes (Gauss-Markov, 600 s: white noise of
+            // 0.0012 deg/sqrt(h) in the same octaves as N) and the record would measure the
+            // sum, not N. `--set bias_instability_deg_h=[...]` adds it.
+            p.bias_instability_deg_h = [0.0; 3];
+        }
         _ => return None,
     }
     Some(p)
 }
 
-const PRESETS: &[&str] = &["dithered", "dithered_5h", "rate_biased"];
+const PRESETS: &[&str] = &["dithered", "dithered_5h", "rate_biased", "lab_rate_biased"];
 
 /// Applies `--set` overrides to parameters.
 pub fn with_sets(params: &SimParams, sets: &[(String, String)]) -> Result<SimParams, String> {
@@ -154,5 +176,71 @@ pub fn run(preset_name: &str, sets: &[(String, String)], out: &Path) -> ExitCode
             eprintln!("error: {e}");
             ExitCode::from(1)
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn lab_rate_biased_is_the_issue_17_headline_case() {
+        let p = preset("lab_rate_biased").unwrap();
+        assert!(PRESETS.contains(&"lab_rate_biased"));
+        assert_eq!(
+            (p.mode, p.duration_s, p.sample_rate_hz),
+            (Mode::RateBiased, 7200.0, 200.0)
+        );
+        assert_eq!(p.pulse_weight_arcsec, [1.6; 3]);
+        assert_eq!(p.arw_deg_rth, Some([0.001; 3]));
+        assert_eq!((p.delay_s, p.rest_s, p.spin_up_s), (0.003, 2.0, Some(8.0)));
+        assert_eq!(p.ramp_shape, RampShape::Uniform);
+        assert_eq!((p.inner_start_deg, p.inner_rate_deg_s), (174.0, 60.0));
+        assert_eq!(p.bias_instability_deg_h, [0.0; 3]);
+        // Mode defaults otherwise: harmonics, ripple and the temperature trend on.
+        assert_eq!(
+            (&p.harmonics, &p.rate_ripple, p.temperature_trend),
+            (&None, &None, None)
+        );
+        // The spin-up ends at 10 s at 60 deg/s (7.5 deg/s^2).
+        let short = SimParams {
+            duration_s: 12.0,
+            ..p
+        };
+        let truth = simulate(&short).unwrap().truth;
+        let ramp = truth.inner_profile[1];
+        assert_eq!((ramp.start_row, ramp.t_end_s), (400, 10.0));
+        assert!((ramp.accel_deg_s2 - 7.5).abs() < 1e-12);
+        assert!(truth.temperature_trend && truth.harmonics.len() == 9);
+    }
+
+    #[test]
+    fn sets_reach_the_motion_parameters() {
+        let base = preset("rate_biased").unwrap();
+        let sets: Vec<(String, String)> = [
+            ("spin_up_s", "8"),
+            ("ramp_shape", "trapezoidal"),
+            ("table_jitter_arcsec", "2"),
+            ("table_jitter_tau_s", "0.02"),
+            (
+                "inner_schedule",
+                "[{ rate_deg_s = 60, duration_s = 100 }, { rate_deg_s = 0, duration_s = 10 }]",
+            ),
+        ]
+        .iter()
+        .map(|(k, v)| ((*k).to_owned(), (*v).to_owned()))
+        .collect();
+        let p = with_sets(&base, &sets).unwrap();
+        assert_eq!(p.spin_up_s, Some(8.0));
+        assert_eq!(p.ramp_shape, RampShape::Trapezoidal);
+        assert_eq!((p.table_jitter_arcsec, p.table_jitter_tau_s), (2.0, 0.02));
+        assert_eq!(p.inner_schedule.len(), 2);
+        let bad = with_sets(&base, &[("ramp_shape".to_owned(), "smooth".to_owned())]).unwrap_err();
+        assert!(
+            bad.contains("smooth") && bad.contains("trapezoidal"),
+            "{bad}"
+        );
+        let typo = with_sets(&base, &[("spin_up".to_owned(), "8".to_owned())]).unwrap_err();
+        assert!(typo.contains("did you mean `spin_up_s`?"), "{typo}");
     }
 }
