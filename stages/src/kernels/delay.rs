@@ -978,6 +978,78 @@ pub fn rate_noise(rate: &[f64], half_rows: usize) -> f64 {
     1.482_6 * *m / 3f64.sqrt()
 }
 
+/// Rows on each side of the smoothed table rate at `sample_rate_hz`: [`RATE_HALF_WINDOW_S`] in
+/// whole rows, at least one.
+pub fn rate_half_rows(sample_rate_hz: f64) -> usize {
+    (RATE_HALF_WINDOW_S * sample_rate_hz).round().max(1.0) as usize
+}
+
+/// Default of the smallest rms rate change that makes the delay observable, deg/s (`sync`'s
+/// `min_rate_change_deg_s`).
+pub const MIN_RATE_CHANGE_DEG_S: f64 = 0.01;
+
+/// The rate change must also be this many times the rate noise to make the delay observable.
+pub const RATE_CHANGE_NOISE_FACTOR: f64 = 10.0;
+
+/// Whether a record's table motion makes the delay observable: the criterion `sync` applies,
+/// shared so that every caller (`sync`, `sagnac inspect`) decides alike.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Observability {
+    /// [`rate_change_rms`] of the delay regressor, deg/s.
+    pub rate_change_deg_s: f64,
+    /// [`rate_noise`] of the smoothed rate, deg/s.
+    pub rate_noise_deg_s: f64,
+    /// The rate change needed: the larger of the minimum and [`RATE_CHANGE_NOISE_FACTOR`]
+    /// times the rate noise, deg/s.
+    pub threshold_deg_s: f64,
+    pub observable: bool,
+}
+
+impl Observability {
+    /// The decision from the two measures and the minimum rate change (deg/s).
+    pub fn new(rate_change_deg_s: f64, rate_noise_deg_s: f64, min_rate_change_deg_s: f64) -> Self {
+        let threshold_deg_s =
+            min_rate_change_deg_s.max(RATE_CHANGE_NOISE_FACTOR * rate_noise_deg_s);
+        Self {
+            rate_change_deg_s,
+            rate_noise_deg_s,
+            threshold_deg_s,
+            observable: rate_change_deg_s >= threshold_deg_s,
+        }
+    }
+}
+
+/// [`Observability`] of a table record (`table` unwrapped, deg; `time` s) at `sample_rate_hz`,
+/// measured as `sync` measures it: the rate over [`rate_half_rows`] rows each side, the
+/// regressor corrected for gaps ([`delay_regressor`]) when the record has any.
+pub fn delay_observability(
+    time: &[f64],
+    table: &[f64],
+    sample_rate_hz: f64,
+    min_rate_change_deg_s: f64,
+) -> Result<Observability, FitError> {
+    let dt = 1.0 / sample_rate_hz;
+    let half_rows = rate_half_rows(sample_rate_hz);
+    let mut rate = Vec::new();
+    central_rate(time, table, half_rows, &mut rate);
+    let mut with_gaps = Vec::new();
+    let regressor: &[f64] = if time_gaps(time, dt) > 0 {
+        delay_regressor(time, &rate, dt, &mut with_gaps);
+        &with_gaps
+    } else {
+        &rate
+    };
+    let (rate_change, noise) = rayon::join(
+        || rate_change_rms(time, table, regressor),
+        || rate_noise(&rate, half_rows),
+    );
+    Ok(Observability::new(
+        rate_change?,
+        noise,
+        min_rate_change_deg_s,
+    ))
+}
+
 /// Cubic Hermite interpolation between `(t0, a0, r0)` and `(t1, a1, r1)` at `t`.
 fn hermite(t0: f64, a0: f64, r0: f64, t1: f64, a1: f64, r1: f64, t: f64) -> f64 {
     let h = t1 - t0;

@@ -31,9 +31,9 @@ use serde::Deserialize;
 use crate::columns::{numeric_columns, unit_in};
 use crate::kernels::angle::unwrap;
 use crate::kernels::delay::{
-    RATE_HALF_WINDOW_S, angle_difference, angle_difference_in_place, central_rate, compensate,
-    delay_fit_options, delay_regressor, difference_against, estimate_delay, fixed_delay,
-    rate_change_rms, rate_noise, time_gaps,
+    MIN_RATE_CHANGE_DEG_S, Observability, angle_difference, angle_difference_in_place,
+    central_rate, compensate, delay_fit_options, delay_regressor, difference_against,
+    estimate_delay, fixed_delay, rate_change_rms, rate_half_rows, rate_noise, time_gaps,
 };
 use crate::kernels::scan::{first_non_finite, first_not_increasing};
 use crate::kernels::simulate::{DEG, EARTH_RATE_RAD_S};
@@ -112,7 +112,7 @@ fn default_azimuths() -> Vec<f64> {
     vec![0.0, 120.0, 240.0]
 }
 fn default_min_rate_change() -> f64 {
-    0.01
+    MIN_RATE_CHANGE_DEG_S
 }
 fn default_window() -> f64 {
     20.0
@@ -515,7 +515,7 @@ impl Stage for SyncStage {
             None => None,
         };
         let beta_const = p.outer_angle_deg.unwrap_or(0.0);
-        let half_rows = (RATE_HALF_WINDOW_S * r.fs).round().max(1.0) as usize;
+        let half_rows = rate_half_rows(r.fs);
         // The gyro side and the table side are independent until they are compared.
         let gyro_angle = || -> Result<Vec<f64>, StageError> {
             let weights: Vec<f64> = (0..p.columns.len())
@@ -631,7 +631,8 @@ impl Stage for SyncStage {
             || rate_noise(&rate, half_rows),
         );
         let rate_change = rate_change.map_err(fit_err)?;
-        let observable = rate_change >= p.min_rate_change_deg_s.max(10.0 * noise);
+        let observability = Observability::new(rate_change, noise, p.min_rate_change_deg_s);
+        let observable = observability.observable;
         let opts = delay_fit_options(r.fs);
         let (fit, estimated, source) = match self.fixed {
             Some(tau) => (
@@ -663,7 +664,7 @@ impl Stage for SyncStage {
                 };
                 ctx.warn(format!(
                     "the delay is not observable: the table rate changes by {rate_change:.3e} deg/s rms beyond constant rate, below {:.3e} deg/s (a delay at constant rate is an angle offset; a spin-up or reversal in the record makes it observable); {}",
-                    p.min_rate_change_deg_s.max(10.0 * noise),
+                    observability.threshold_deg_s,
                     if source == "fallback" {
                         format!("applying `fallback_delay_s` = {tau} s")
                     } else {
@@ -1096,5 +1097,38 @@ mod tests {
         assert!(worst < 1e-5, "worst error {worst}");
         // 20 seeds: the rms of 20 standard normals is 1 +- 0.16 (1 sigma).
         assert!((0.6..1.6).contains(&z_rms), "z rms {z_rms}");
+    }
+
+    #[test]
+    fn delay_observability_decides_as_the_stage_does() {
+        // With a spin-up, without one, and with lost rows: the shared kernel function gives
+        // the stage's numbers bit for bit (`sagnac inspect` relies on it).
+        let (rec, _) = scaled(&SimParams {
+            dropped_rows: vec![3000, 3001, 7000],
+            ..sim(4, 40.0)
+        });
+        for table in [rec.clone(), rows(&rec, 1600), rows(&rec, 500)] {
+            let (out, _) = run_stage(&factory(), "", std::slice::from_ref(&table)).unwrap();
+            let delay = &out[1];
+            let time = table.f64_values("time").unwrap();
+            let mut angle = Vec::new();
+            unwrap(
+                &time,
+                &table.f64_values("inner_angle").unwrap(),
+                360.0,
+                &mut angle,
+            );
+            let fs = sample_rate(table.schema()).unwrap();
+            let o = crate::kernels::delay::delay_observability(
+                &time,
+                &angle,
+                fs,
+                MIN_RATE_CHANGE_DEG_S,
+            )
+            .unwrap();
+            assert_eq!(o.observable, flag(delay, "observable"));
+            assert_eq!(Some(o.rate_change_deg_s), value(delay, "rate_change_deg_s"));
+            assert_eq!(Some(o.rate_noise_deg_s), value(delay, "rate_noise_deg_s"));
+        }
     }
 }
