@@ -8,6 +8,7 @@ pub mod bartlett;
 pub mod block_mean;
 pub mod delay;
 pub mod harmonic_fit;
+pub mod motion;
 pub mod phasor;
 pub mod polynomial_trend;
 pub mod revolution;
