@@ -196,7 +196,7 @@ const PARAMS: &[(&str, &str, &str, &str)] = &[
         "table_jitter_arcsec",
         "float",
         "arcsec",
-        "turntable angle jitter, a real inner-axis motion the gyros and the encoder both see: rms of a first-order Gauss-Markov angle (sampled exactly at the sample instants, linear between); 0 = off",
+        "turntable angle jitter, a real inner-axis motion the gyros and the encoder both see: rms of a first-order Gauss-Markov angle over the whole record, rest included (sampled exactly at the sample instants, linear between); 0 = off",
     ),
     (
         "table_jitter_tau_s",

@@ -1,5 +1,5 @@
 //! Turntable angle jitter: a real motion of the inner axis that the gyros and the encoder both
-//! see.
+//! see, over the whole record (the rest too: the servo holds the axis with the same jitter).
 //!
 //! The jitter angle is a first-order Gauss-Markov process with steady-state std `sigma` and
 //! correlation time `tau`: `E[j(t) j(t + h)] = sigma^2 exp(-|h| / tau)`. Sampled at the sample

@@ -204,7 +204,8 @@ pub struct SimParams {
     /// White encoder noise std, deg. Default 0.
     pub encoder_noise_deg: f64,
     /// Turntable angle jitter, a real inner-axis motion seen by the gyros and the encoder:
-    /// steady-state rms of a first-order Gauss-Markov angle, arcsec. Default 0 (off).
+    /// steady-state rms of a first-order Gauss-Markov angle over the whole record (rest
+    /// included), arcsec. Default 0 (off).
     pub table_jitter_arcsec: f64,
     /// Correlation time of the table jitter, s. Default 0.02.
     pub table_jitter_tau_s: f64,
