@@ -120,7 +120,7 @@ pub fn factory() -> TypedFactory<RevolutionParams> {
         optional_inputs: 0,
         outputs: vec![
             PortDoc::new("main", "the input rows (all columns unchanged) plus `revolution` and `theta`"),
-            PortDoc::new("segments", "one row per complete revolution: `revolution, start_row, end_row (exclusive), start_time, duration, mean_rate (deg/s, signed), rows, missing_rows, reversed, stretch` (rows of the input; times interpolated at the zero crossings; `stretch` numbers the steady stretches from 0)"),
+            PortDoc::new("segments", "one row per complete revolution: `revolution, start_row, end_row (exclusive), start_time, duration, mean_rate (deg/s, signed), rows, missing_rows, reversed, stretch` (rows of the input; times interpolated at the zero crossings; `stretch` is the index of its steady stretch among all the stretches found, in time order, so a dropped stretch leaves its number unused)"),
         ],
         example: "[stages.revolution]\ntype = \"revolution\"\ninputs = [\"sync\"]\nparams = { angle = \"table_angle\" }\n".into(),
     };
