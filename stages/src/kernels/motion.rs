@@ -13,7 +13,8 @@
 //!   `q / (sqrt 6 * 2h dt)`, `q` the resolution seen in the data (the smallest second
 //!   difference of the angle above float precision): a record resting on one encoder count
 //!   most of the time has a MAD of zero, yet its moving parts carry that rounding; and the
-//!   float precision of the angles (4 ulp of the largest one over the window `2h dt`). Then
+//!   float precision of the angles (4 ulp of the largest one, at least of 1 deg, over the
+//!   window `2h dt`). Then
 //!   `sigma_a = sqrt 3 sigma_r / (2h dt)` (the acceleration's second difference has three
 //!   times the variance of the rate's first difference, over a span `2h dt` longer).
 //! * A row belongs to a ramp when `|a| > 5 sigma_a` ([`DETECTION_SIGMAS`]): for Gaussian noise
@@ -26,7 +27,13 @@
 //!   squared residuals of the angle to a line (steady) or a parabola (ramp) on each side,
 //!   searched `3h` rows around the coarse boundary (the acceleration's window spreads a corner
 //!   over `2h` rows each side) with `8h` rows of each model. For uniform ramps that is the
-//!   corner to a sample or two; a jerk-limited ramp's boundary lands inside its jerk phase.
+//!   corner to a sample or two.
+//! * A ramp between two steady stretches is then placed from their lines, its tangents
+//!   (see `ramps_between_steady_lines`): a uniform ramp's corners again, a jerk-limited
+//!   ramp's those of the uniform ramp with the same lines and angle (its jerk phases'
+//!   middles, to a twelfth of the jerk time), and a rate step within a sample no ramp at all,
+//!   where the change-point fit, fitting a parabola to a kink, would make one of about `4h`
+//!   rows.
 //!
 //! A rate change smaller than about `9 sigma_r` (`5 sigma_a` times `2h dt`) within 0.2 s
 //! makes no boundary; it shows in the steadiness of the plateau it falls in.
@@ -169,6 +176,7 @@ pub fn table_motion(time: &[f64], angle: &[f64], sample_rate_hz: f64) -> Motion 
     }
     let runs = coarse_runs(&accel, noise.ramp_threshold_deg_s2, 2 * h);
     let runs = refine_boundaries(time, angle, runs, h);
+    let runs = ramps_between_steady_lines(time, angle, &runs, h);
     // A ramp's end rates are its steady neighbours' mean rates where it has them: far better
     // determined than its parabola's rate at a boundary known to a sample.
     let steady: Vec<Option<f64>> = runs
@@ -195,13 +203,14 @@ pub fn table_motion(time: &[f64], angle: &[f64], sample_rate_hz: f64) -> Motion 
 /// The noise floor and thresholds (module documentation).
 fn noise_floor(angle: &[f64], rate: &[f64], h: usize, span: f64) -> MotionNoise {
     let mad = rate_noise(rate, h);
-    let largest = angle.iter().fold(0.0f64, |m, a| m.max(a.abs()));
+    // Angles are taken as no finer than the float precision of 1 deg (an all-zero record).
+    let largest = angle.iter().fold(1.0f64, |m, a| m.max(a.abs()));
     let ulp = f64::EPSILON * largest;
     // A second difference of three angles is computed to about 4 ulp.
     let q = resolution(angle, 8.0 * ulp);
     let rounding = q / (6f64.sqrt() * span);
     let float = 4.0 * ulp / span;
-    let rate_sigma = mad.max(rounding).max(float).max(f64::MIN_POSITIVE);
+    let rate_sigma = mad.max(rounding).max(float);
     let accel_sigma = 3f64.sqrt() * rate_sigma / span;
     MotionNoise {
         half_rows: h,
@@ -382,6 +391,73 @@ fn refine_boundaries(time: &[f64], angle: &[f64], mut runs: Vec<Run>, h: usize) 
         }
     }
     runs
+}
+
+/// Places each ramp between two steady runs from the steady runs' lines, which are far better
+/// determined than the ramp's corners. For a uniform ramp the lines `L1`, `L2` (rates `R1`,
+/// `R2`) are its tangents at the corners, so they cross at its middle `t_m`, where the angle
+/// lies `(R2 - R1) D / 8` beyond them (`D` the ramp's duration): `D = 8 (theta(t_m) -
+/// L(t_m)) / (R2 - R1)`, `theta(t_m)` interpolated between the rows around it. A
+/// jerk-limited ramp gets the corners of the uniform ramp that joins the same lines with the
+/// same angle; a rate step within a sample, a ramp of at most two samples (none if no row
+/// falls inside it: the steady runs then meet). Where the result would not stay between the
+/// middles of the steady runs (an asymmetric ramp, lines nearly parallel), the change-point
+/// boundaries are kept.
+fn ramps_between_steady_lines(time: &[f64], angle: &[f64], runs: &[Run], h: usize) -> Vec<Run> {
+    let line = |r: &Run| {
+        let margin = steady_margin(r, h);
+        fit_poly(time, angle, r.start + margin..r.end - margin, 1)
+    };
+    // The new boundaries of each ramp, computed from the runs as they are (`None`: kept).
+    let placed: Vec<Option<(usize, usize)>> = (0..runs.len())
+        .map(|i| {
+            let (before, ramp, after) = (runs.get(i.wrapping_sub(1))?, &runs[i], runs.get(i + 1)?);
+            if ramp.trend == Trend::Steady
+                || before.trend != Trend::Steady
+                || after.trend != Trend::Steady
+            {
+                return None;
+            }
+            let (l1, l2) = (line(before)?, line(after)?);
+            let at = |p: &Poly, t: f64| p.origin + p.relative_at(t);
+            let t_ref = 0.5 * (time[ramp.start] + time[ramp.end - 1]);
+            let (r1, r2) = (l1.rate_at(t_ref), l2.rate_at(t_ref));
+            let t_m = t_ref + (at(&l2, t_ref) - at(&l1, t_ref)) / (r1 - r2);
+            let (lo, hi) = (
+                before.start + before.len() / 2,
+                after.start + after.len() / 2,
+            );
+            if !(t_m > time[lo] && t_m < time[hi]) {
+                return None;
+            }
+            let j = time.partition_point(|&t| t <= t_m).clamp(1, time.len() - 1) - 1;
+            let w = (t_m - time[j]) / (time[j + 1] - time[j]);
+            let theta = angle[j] + w * (angle[j + 1] - angle[j]);
+            let d = (8.0 * (theta - at(&l1, t_m)) / (r2 - r1)).max(0.0);
+            let first = time.partition_point(|&t| t < t_m - 0.5 * d);
+            let last = time.partition_point(|&t| t < t_m + 0.5 * d);
+            (first > lo && last < hi).then_some((first, last))
+        })
+        .collect();
+    let mut out: Vec<Run> = Vec::with_capacity(runs.len());
+    for (i, run) in runs.iter().enumerate() {
+        let mut run = *run;
+        if let Some((_, last)) = i.checked_sub(1).and_then(|j| placed[j]) {
+            run.start = last;
+        }
+        if let Some((first, _)) = placed.get(i + 1).copied().flatten() {
+            run.end = first;
+        }
+        if let Some((first, last)) = placed[i] {
+            run.start = first;
+            run.end = last;
+        }
+        // A ramp no row falls in is left out: the steady runs around it meet.
+        if run.start < run.end {
+            out.push(run);
+        }
+    }
+    out
 }
 
 /// A least-squares polynomial of the angle in the scaled time `s = (t - centre) / half_span`.

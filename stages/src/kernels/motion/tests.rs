@@ -723,3 +723,42 @@ fn simulated_dithered_rest_is_one_rest_segment() {
         assert_eq!(motion.reversals, 0);
     }
 }
+
+#[test]
+fn a_rate_step_within_a_sample_is_no_ramp() {
+    // A ramp of a few ms (0.05 deg/s at 30 deg/s^2, 2 deg/s at 1000 deg/s^2) is a kink at
+    // 200 Hz: the tangents meet at it, and the angle there, interpolated between two rows, is
+    // on them to within `step dt / 4` plus its noise. The ramp found, `8 (angle - line) /
+    // step` long, spans at most `2 dt + 24 sigma / step` at 3 sigma (a row more, rounded to
+    // rows), or nothing.
+    for (step, accel) in [(0.05, 30.0), (2.0, 1000.0)] {
+        let profile = Profile::start(33.0, 0.0)
+            .hold(5.002)
+            .ramp(step, accel)
+            .hold(30.0);
+        for enc in encoders() {
+            let (time, angle) = record(&profile, 35.0, enc, 11);
+            let motion = table_motion(&time, &angle, FS);
+            let segs = &motion.segments;
+            let kinds: Vec<&str> = segs.iter().map(|s| s.kind.as_str()).collect();
+            let sigma = (enc.sigma * enc.sigma + enc.q * enc.q / 12.0).sqrt();
+            let longest = 2.0 * DT + 24.0 * sigma / step + DT;
+            match kinds.as_slice() {
+                ["rest", "plateau"] => {}
+                ["rest", "accelerating", "plateau"] => {
+                    assert!(segs[1].duration_s() <= longest, "{enc:?}: {segs:#?}");
+                }
+                _ => panic!("{step} deg/s, {enc:?}: {segs:#?}"),
+            }
+            // Its middle is the step, at 5.002 s (a lost row there moves a boundary by one).
+            let plateau = segs.last().unwrap();
+            let middle = 0.5 * (segs[1].start_s + plateau.start_s);
+            assert!(
+                (middle - 5.002).abs() <= 0.5 * longest + DT,
+                "{step} deg/s, {enc:?}: {segs:#?}"
+            );
+            let tol = 5.0 * sigma * (12.0 / 5800.0f64).sqrt() / 29.0 + 1.5 * enc.q / 29.0;
+            assert!((plateau.mean_rate_deg_s - step).abs() <= tol);
+        }
+    }
+}
