@@ -2,6 +2,7 @@
 //! work is done by `sagnac-engine` and the stages of `sagnac-stages`.
 
 mod demo;
+mod inspect;
 mod progress;
 mod report;
 mod simulate_cmd;
@@ -103,6 +104,26 @@ enum Command {
         #[arg(long, short = 'o')]
         out: PathBuf,
     },
+    /// Describe a recording: columns, units, metadata, duration, sample rate, gaps, the
+    /// turntable's motion as segments, and whether the delay is observable.
+    #[command(long_about = inspect::HELP)]
+    Inspect {
+        /// The recording (Parquet or CSV).
+        file: PathBuf,
+        /// `text` for the terminal; `json` prints one JSON object on stdout.
+        #[arg(long, value_enum, default_value = "text")]
+        format: Format,
+        /// The turntable angle analysed for motion and delay observability (default
+        /// `inner_angle`, if the file has it).
+        #[arg(long, value_name = "COLUMN")]
+        angle: Option<String>,
+        /// The outer-gimbal angle (default `outer_angle`, if the file has it).
+        #[arg(long, value_name = "COLUMN")]
+        outer: Option<String>,
+        /// The time column, in s (default `time`).
+        #[arg(long, value_name = "COLUMN")]
+        time: Option<String>,
+    },
     /// Simulate a recording (5 h rate-biased by default), run the ARW recipe of its mode on it
     /// and compare with truth.
     Demo {
@@ -158,6 +179,19 @@ fn main() -> ExitCode {
             Err(code) => code,
         },
         Command::Demo { out, mode } => demo::run(&registry, &out, mode),
+        Command::Inspect {
+            file,
+            format,
+            angle,
+            outer,
+            time,
+        } => inspect::run(&inspect::Request {
+            file: &file,
+            format,
+            time: (time.as_deref().unwrap_or("time"), time.is_some()),
+            angle: angle.as_deref(),
+            outer: outer.as_deref(),
+        }),
     }
 }
 
