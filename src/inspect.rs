@@ -39,9 +39,10 @@ sample rate, gaps, the turntable's motion as segments (rest, ramps, plateaus, re
 whether the delay between table and gyros is observable.
 
 The file is read as the `read` stage reads it (the footer, then only the time and angle
-columns). Motion thresholds come from the record's own noise: ramps are accelerations beyond
-5 sigma of the smoothed rate's noise, rest a mean rate within 5 sigma of zero. The delay is
-judged with the criterion `sync` applies (see `sagnac stages sync`).
+columns). Motion thresholds come from the record's own noise (encoder noise and rounding on
+a rate smoothed over 0.2 s): a ramp is an acceleration beyond 5 sigma of its noise, rest a mean
+rate within 5 sigma of the rate noise from zero. The delay is judged with the criterion `sync`
+applies (see `sagnac stages sync`).
 
 --format json prints one JSON object on stdout; every key is always present (null where it
 does not apply):
@@ -53,8 +54,10 @@ does not apply):
                      encoder_resolution_deg, encoder_noise_deg}      dropped_rows: a count
   time: {column, start_s, end_s, duration_s}  duration: end - start + one sample period
   sample_rate: {hz, source, metadata_hz, measured_hz, median_step_s}
-                                           hz: the rate a pipeline uses; source: metadata |
-                                           estimated; measured: 1 / median step of all rows
+                                           hz: the rate gaps are counted at (a pipeline's);
+                                           source: metadata | estimated (from the first
+                                           rows) | command line; measured: 1 / median step
+                                           of all rows
   gaps: {count, lost_rows, first: [{row, from_s, to_s, lost_rows}]}
                                            a step over 1.5 sample periods; first: at most 5
   inner, outer: null | {column, unit, reversals, noise, segments}
@@ -95,6 +98,8 @@ pub struct Request<'a> {
     pub time: (&'a str, bool),
     pub angle: Option<&'a str>,
     pub outer: Option<&'a str>,
+    /// `--sample-rate`: the rate, Hz, for a file without `sample_rate_hz` metadata.
+    pub sample_rate_hz: Option<f64>,
 }
 
 /// Why the inspection stopped: the message and the exit code.
@@ -150,23 +155,28 @@ struct AngleColumn {
     name: String,
     unit: String,
     to_deg: f64,
+    /// The file gives no unit; deg was assumed.
+    assumed: bool,
 }
 
 /// The whole report as JSON (the text form is printed from it, so the two agree).
 fn inspect(req: &Request) -> Result<Value, Failure> {
     let path = req.file;
     let shown = path.display().to_string();
-    if !path.is_file() {
+    if !path.exists() {
         return Err(Failure::invalid(format!(
             "input file {shown} does not exist"
         )));
+    }
+    if !path.is_file() {
+        return Err(Failure::invalid(format!("{shown} is not a file")));
     }
     let (time_name, time_given) = req.time;
     let params = ReadParams {
         path: shown.clone(),
         format: ReadFormat::Auto,
         rename: BTreeMap::new(),
-        sample_rate_hz: None,
+        sample_rate_hz: req.sample_rate_hz,
         units: BTreeMap::new(),
         metadata: BTreeMap::new(),
         time: time_name.to_owned(),
@@ -174,10 +184,15 @@ fn inspect(req: &Request) -> Result<Value, Failure> {
         columns: None,
     };
     let stage = ReadStage::new(params, &CreateCtx::default()).map_err(|errors| {
+        let flag = |path: &str| match path {
+            "sample_rate_hz" => "--sample-rate".to_owned(),
+            "time" => "--time".to_owned(),
+            other => format!("`{other}`"),
+        };
         Failure::invalid(
             errors
                 .iter()
-                .map(ToString::to_string)
+                .map(|e| format!("{}: {e}", flag(&e.path)))
                 .collect::<Vec<_>>()
                 .join("; "),
         )
@@ -191,6 +206,9 @@ fn inspect(req: &Request) -> Result<Value, Failure> {
                 if time_given {
                     f.code = EXIT_INVALID;
                 }
+            }
+            Some("sample_rate_hz") => {
+                f.note = Some("`--sample-rate HZ` gives the sample rate".into());
             }
             Some("format") => {
                 f.note = Some(
@@ -224,13 +242,19 @@ fn inspect(req: &Request) -> Result<Value, Failure> {
         .next()
         .ok_or_else(|| Failure::failed(format!("{shown}: reading gave no table")))?;
     let prefix = format!("{READ_ID}: ");
-    let warnings: Vec<String> = plan
+    let mut warnings: Vec<String> = plan
         .warnings
         .iter()
         .cloned()
         .chain(sinks.warnings())
         .map(|w| w.strip_prefix(&prefix).map_or(w.clone(), str::to_owned))
         .collect();
+    for c in inner.iter().chain(&outer).filter(|c| c.assumed) {
+        warnings.push(format!(
+            "{shown} gives no unit for `{}`; taken as deg",
+            c.name
+        ));
+    }
 
     let time = table
         .f64_column(time_name)
@@ -286,7 +310,13 @@ fn inspect(req: &Request) -> Result<Value, Failure> {
         },
         "sample_rate": {
             "hz": fs,
-            "source": if metadata_hz.is_some() { "metadata" } else { "estimated" },
+            "source": if req.sample_rate_hz.is_some() {
+                "command line"
+            } else if metadata_hz.is_some() {
+                "metadata"
+            } else {
+                "estimated"
+            },
             "metadata_hz": metadata_hz,
             "measured_hz": median.map(|m| 1.0 / m),
             "median_step_s": median,
@@ -374,16 +404,27 @@ fn angle_column(
         )));
     }
     // `read` gives the v1 angle columns their unit; another column without one is taken in deg.
-    let unit = unit_of(field).unwrap_or("deg");
+    let (unit, assumed) = match unit_of(field) {
+        Some(u) => (u, false),
+        None => ("deg", true),
+    };
     match Unit::parse(unit) {
         Some(u) if u.kind == Kind::Angle => Ok(Some(AngleColumn {
             name: name.to_owned(),
             unit: unit.to_owned(),
             to_deg: u.si / Unit::parse("deg").map_or(1.0, |d| d.si),
+            assumed,
         })),
-        _ => Err(Failure::failed(format!(
-            "{file}: the angle column `{name}` has unit `{unit}`, not an angle (deg, rad, ...)"
-        ))),
+        _ => {
+            let message = format!(
+                "{file}: the angle column `{name}` has unit `{unit}`, not an angle (deg, rad, ...)"
+            );
+            Err(if named.is_some() {
+                Failure::invalid(message)
+            } else {
+                Failure::failed(message)
+            })
+        }
     }
 }
 
@@ -557,10 +598,10 @@ fn print_text(r: &Value) {
         f(&t["duration_s"])
     );
     let sr = &r["sample_rate"];
-    let from = if sr["source"] == "metadata" {
-        "from the file metadata".to_owned()
-    } else {
-        "estimated: no sample_rate_hz metadata".to_owned()
+    let from = match sr["source"].as_str() {
+        Some("metadata") => "from the file metadata",
+        Some("command line") => "from --sample-rate",
+        _ => "estimated: no sample_rate_hz metadata",
     };
     outln!(
         "rate      {} Hz ({from}); measured {} Hz (median step {} s)",

@@ -123,6 +123,9 @@ enum Command {
         /// The time column, in s (default `time`).
         #[arg(long, value_name = "COLUMN")]
         time: Option<String>,
+        /// The sample rate, for a file without `sample_rate_hz` metadata (else estimated).
+        #[arg(long = "sample-rate", value_name = "HZ")]
+        sample_rate: Option<f64>,
     },
     /// Simulate a recording (5 h rate-biased by default), run the ARW recipe of its mode on it
     /// and compare with truth.
@@ -185,12 +188,14 @@ fn main() -> ExitCode {
             angle,
             outer,
             time,
+            sample_rate,
         } => inspect::run(&inspect::Request {
             file: &file,
             format,
             time: (time.as_deref().unwrap_or("time"), time.is_some()),
             angle: angle.as_deref(),
             outer: outer.as_deref(),
+            sample_rate_hz: sample_rate,
         }),
     }
 }

@@ -496,6 +496,20 @@ fn bad_input_is_a_clear_error_with_its_exit_code() {
     let r = inspect_json(d, "notime.csv", &["--time", "t"]);
     assert_eq!(r["rows"], 3);
     assert_eq!(kinds(&r), ["rest"]);
+    let reason = r["delay"]["reason"].as_str().unwrap();
+    assert!(reason.contains("3 rows are too few"), "{reason}");
+    // A column without a unit is taken in degrees, with a warning.
+    write(d, "az.csv", "time,azimuth\n0.005,10\n0.010,10\n0.015,10\n");
+    let r = inspect_json(d, "az.csv", &["--angle", "azimuth"]);
+    assert_eq!(r["inner"]["unit"], "deg");
+    assert!(
+        r["warnings"].as_array().unwrap().iter().any(|w| w
+            .as_str()
+            .unwrap()
+            .contains("no unit for `azimuth`; taken as deg")),
+        "{}",
+        r["warnings"]
+    );
 
     let o = run(&["inspect", "notime.csv", "--time", "t", "--angle", "azimuth"]);
     assert_eq!(o.code, 2);
@@ -530,6 +544,47 @@ fn bad_input_is_a_clear_error_with_its_exit_code() {
     let o = run(&["inspect", "cut.parquet"]);
     assert_eq!(o.code, 1);
     assert!(o.stderr.contains("cut.parquet"), "{}", o.stderr);
+
+    // One row: no sample rate can be estimated, `--sample-rate` gives it.
+    write(d, "one.csv", "time,inner_angle\n0.005,10\n");
+    let o = run(&["inspect", "one.csv"]);
+    assert_eq!(o.code, 1);
+    assert!(
+        o.stderr
+            .contains("cannot estimate the sample rate of one.csv")
+            && o.stderr.contains("--sample-rate HZ"),
+        "{}",
+        o.stderr
+    );
+    let r = inspect_json(d, "one.csv", &["--sample-rate", "200"]);
+    assert_eq!(r["sample_rate"]["source"], "command line");
+    assert_eq!(kinds(&r), ["rest"]);
+    let o = run(&["inspect", "one.csv", "--sample-rate", "0"]);
+    assert_eq!(o.code, 2);
+    assert!(o.stderr.contains("--sample-rate"), "{}", o.stderr);
+    // A directory, a column that is not an angle, and a NaN angle.
+    let o = run(&["inspect", "."]);
+    assert_eq!(o.code, 2);
+    assert!(o.stderr.contains("is not a file"), "{}", o.stderr);
+    let o = run(&["inspect", "notime.csv", "--time", "t", "--angle", "t"]);
+    assert_eq!(o.code, 2);
+    assert!(
+        o.stderr.contains("has unit `s`, not an angle"),
+        "{}",
+        o.stderr
+    );
+    write(
+        d,
+        "nan.csv",
+        "time,inner_angle\n0.005,10\n0.010,nan\n0.015,3\n",
+    );
+    let o = run(&["inspect", "nan.csv"]);
+    assert_eq!(o.code, 1);
+    assert!(
+        o.stderr.contains("nan.csv: `inner_angle` is NaN at row 1"),
+        "{}",
+        o.stderr
+    );
 
     // A file without a turntable angle is still inspected (no motion, no delay).
     write(d, "imu.csv", "time,gyro_x\n0.005,1\n0.010,2\n0.015,3\n");
