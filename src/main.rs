@@ -2,6 +2,7 @@
 //! work is done by `sagnac-engine` and the stages of `sagnac-stages`.
 
 mod demo;
+mod inspect;
 mod progress;
 mod report;
 mod simulate_cmd;
@@ -104,6 +105,29 @@ enum Command {
         #[arg(long, short = 'o')]
         out: PathBuf,
     },
+    /// Describe a recording: columns, units, metadata, duration, sample rate, gaps, the
+    /// turntable's motion as segments, and whether the delay is observable.
+    #[command(long_about = inspect::HELP)]
+    Inspect {
+        /// The recording (Parquet or CSV).
+        file: PathBuf,
+        /// `text` for the terminal; `json` prints one JSON object on stdout.
+        #[arg(long, value_enum, default_value = "text")]
+        format: Format,
+        /// The turntable angle analysed for motion and delay observability (default
+        /// `inner_angle`, if the file has it).
+        #[arg(long, value_name = "COLUMN")]
+        angle: Option<String>,
+        /// The outer-gimbal angle (default `outer_angle`, if the file has it).
+        #[arg(long, value_name = "COLUMN")]
+        outer: Option<String>,
+        /// The time column, in s (default `time`).
+        #[arg(long, value_name = "COLUMN")]
+        time: Option<String>,
+        /// The sample rate, for a file without `sample_rate_hz` metadata (else estimated).
+        #[arg(long = "sample-rate", value_name = "HZ")]
+        sample_rate: Option<f64>,
+    },
     /// Simulate a recording (5 h rate-biased by default), run the ARW recipe of its mode on it
     /// and compare with truth.
     Demo {
@@ -159,6 +183,21 @@ fn main() -> ExitCode {
             Err(code) => code,
         },
         Command::Demo { out, mode } => demo::run(&registry, &out, mode),
+        Command::Inspect {
+            file,
+            format,
+            angle,
+            outer,
+            time,
+            sample_rate,
+        } => inspect::run(&inspect::Request {
+            file: &file,
+            format,
+            time: (time.as_deref().unwrap_or("time"), time.is_some()),
+            angle: angle.as_deref(),
+            outer: outer.as_deref(),
+            sample_rate_hz: sample_rate,
+        }),
     }
 }
 
