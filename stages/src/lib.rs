@@ -1,7 +1,7 @@
 //! # sagnac-stages
 //!
 //! Every built-in stage of sagnac: reading and writing recordings, the simulator, unit scaling,
-//! block averaging, turntable delay estimation, polynomial detrending, the overlapping Allan
+//! block averaging, lost-row accounting, turntable delay estimation, polynomial detrending, the overlapping Allan
 //! deviation, the 5-term Allan fit and comparisons of results. The numeric
 //! work lives in [`kernels`] as plain slice functions; the stage modules adapt them to Arrow
 //! tables and typed parameters.
@@ -29,6 +29,7 @@ pub fn register_all(registry: &mut Registry) -> Result<(), DuplicateStage> {
     registry.register(signal::harmonic_fit::factory())?;
     registry.register(signal::sync::factory())?;
     registry.register(signal::detrend::factory())?;
+    registry.register(signal::gaps::factory())?;
     registry.register(noise::allan::factory())?;
     registry.register(noise::allan_fit::factory())?;
     registry.register(report::compare::factory())?;

@@ -56,6 +56,8 @@ use std::sync::{Arc, Mutex, PoisonError};
 
 use nalgebra::{DMatrix, DVector};
 
+use crate::kernels::fit_quality::{FitQuality, generalised_chi2};
+
 /// Exponents of tau for the five model terms `A_-2 .. A_2`.
 pub const POWERS: [i32; 5] = [-2, -1, 0, 1, 2];
 
@@ -156,6 +158,10 @@ pub struct AllanFit {
     /// Tau range actually used (smallest, largest fitted tau).
     pub tau_used: (f64, f64),
     pub weighting: Weighting,
+    /// Generalised chi-square of the fitted points under their modelled covariance, its
+    /// degrees of freedom and p-value ([`crate::kernels::fit_quality`]); `None` if that
+    /// covariance could not be factorised.
+    pub quality: Option<FitQuality>,
 }
 
 /// Errors of [`fit_allan`].
@@ -923,7 +929,7 @@ impl fmt::Debug for SpectralCache {
 impl SpectralCache {
     /// The model for these points, built on first use. Callers that ask for the same points at
     /// once wait for the one that builds it (they could do nothing else).
-    fn get(&self, ms: &[usize], n_samples: usize, tau0: f64) -> Arc<SpectralCov> {
+    pub(crate) fn get(&self, ms: &[usize], n_samples: usize, tau0: f64) -> Arc<SpectralCov> {
         let key = SpectralKey {
             ms: ms.to_vec(),
             n_samples,
@@ -1072,6 +1078,30 @@ pub fn fit_allan_cached(
             .iter()
             .filter(|&&x| x)
             .count();
+        // The quality uses the honest covariance (the weights' guard at EDF 4N/m is below
+        // the EDF of white phase noise, about N/2, beyond m = 8, and would shrink the chi2).
+        // Only a point whose modelled variance vanishes (a deterministic ramp) is bounded, at
+        // the EDF 2N no overlapping estimate of N samples reaches.
+        for i in 0..n {
+            let mu = model_avar(&cv.sol.coeffs, t[i]);
+            let lo = mu * mu / n_samples as f64;
+            ctot[(i, i)] = ctot[(i, i)].max(lo + cv.extra[i]);
+        }
+        let known: [f64; 5] = std::array::from_fn(|j| {
+            if opts.fixed[j].is_some() {
+                cv.sol.coeffs[j]
+            } else {
+                0.0
+            }
+        });
+        let fixed_part: Vec<f64> = t.iter().map(|&ti| model_avar(&known, ti)).collect();
+        let quality = generalised_chi2(
+            &ctot,
+            &t,
+            &y,
+            &fixed_part,
+            &estimated(&cv.sol.active, &opts.fixed),
+        );
         return Ok(AllanFit {
             coeffs: cv.sol.coeffs,
             cov,
@@ -1090,6 +1120,7 @@ pub fn fit_allan_cached(
                 t.iter().copied().fold(0.0, f64::max),
             ),
             weighting: opts.weighting,
+            quality,
         });
     }
 }
@@ -1546,6 +1577,124 @@ mod tests {
         c: 0.29,
         rw: 0.1,
     };
+
+    /// p-values of the generalised chi-square over seeds (white PM + white FM, which the
+    /// model describes exactly), with the fraction below 0.05 and the mean.
+    fn p_values(
+        seeds: std::ops::Range<u64>,
+        arw: f64,
+        quant: Quant,
+        opts: &FitOptions,
+    ) -> Vec<f64> {
+        let n = 18_000;
+        let cache = SpectralCache::default();
+        seeds
+            .map(|seed| {
+                let y = simulate(seed, n, arw, quant);
+                let (taus, ms, av) = allan_of(&y, 1.0);
+                let fit = fit_allan_cached(&cache, &taus, &ms, &av, n, 1.0, opts).unwrap();
+                let q = fit.quality.expect("quality");
+                assert_eq!(
+                    q.dof,
+                    fit.n_points
+                        - estimated(&fit.active, &opts.fixed)
+                            .iter()
+                            .filter(|&&x| x)
+                            .count()
+                );
+                q.p_value
+            })
+            .collect()
+    }
+
+    fn p_summary(p: &[f64]) -> (f64, f64) {
+        let k = p.len() as f64;
+        (
+            p.iter().filter(|&&v| v < 0.05).count() as f64 / k,
+            p.iter().sum::<f64>() / k,
+        )
+    }
+
+    /// On data the model describes (white angle noise and ARW, 5 h at 1 s), the p-value of the
+    /// generalised chi-square is close to uniform: over 60 seeds the fraction below 0.05 is
+    /// within its binomial 3-sigma band (at most 8 of 60: 3 + 3 sqrt(60 0.05 0.95) = 8.1)
+    /// and the mean within 3 sigma of 1/2 (sigma = 0.289 / sqrt(60) = 0.037).
+    #[test]
+    fn p_values_are_uniform_on_data_that_follow_the_model() {
+        for (arw, s0) in [(0.001, 500), (0.00033, 600)] {
+            let p = p_values(
+                s0..s0 + 60,
+                arw,
+                Quant::White(Q_WHITE),
+                &FitOptions::default(),
+            );
+            let (below, mean) = p_summary(&p);
+            eprintln!("N = {arw}: fraction p < 0.05 {below:.3}, mean p {mean:.3}");
+            assert!(below * 60.0 <= 8.1, "{below}");
+            assert!((mean - 0.5).abs() <= 3.0 * 0.289 / 60f64.sqrt(), "{mean}");
+        }
+    }
+
+    /// The same over 400 seeds per case, with the counter-like quantisation too (not the
+    /// model: its deterministic pattern is what the floor absorbs), for the report.
+    #[test]
+    #[ignore = "Monte Carlo, 400 seeds per case: run with --release -- --ignored"]
+    fn p_value_monte_carlo() {
+        let qnb = FitOptions {
+            terms: [true, true, true, false, false],
+            ..FitOptions::default()
+        };
+        let held = FitOptions {
+            terms: [true, true, true, false, false],
+            tau_min: 64.0,
+            fixed: [Some(3.0 / 12.0), None, None, None, None],
+            ..FitOptions::default()
+        };
+        for (name, arw, quant, opts) in [
+            (
+                "white dithered, all terms",
+                0.001,
+                Quant::White(Q_WHITE),
+                FitOptions::default(),
+            ),
+            (
+                "white rate-biased, all terms",
+                0.00033,
+                Quant::White(Q_WHITE),
+                FitOptions::default(),
+            ),
+            (
+                "white rate-biased, Q N B",
+                0.00033,
+                Quant::White(Q_WHITE),
+                qnb.clone(),
+            ),
+            (
+                "counter dithered, all terms",
+                0.001,
+                COUNTER,
+                FitOptions::default(),
+            ),
+            ("counter rate-biased, Q N B", 0.00033, COUNTER, qnb),
+            (
+                "counter rate-biased, Q held, from 64 s",
+                0.00033,
+                COUNTER,
+                held,
+            ),
+        ] {
+            let p = p_values(7000..7400, arw, quant, &opts);
+            let (below, mean) = p_summary(&p);
+            let poor = p
+                .iter()
+                .filter(|&&v| v < 1.0 - 0.99f64.powf(1.0 / 3.0))
+                .count();
+            eprintln!(
+                "{name}: fraction p < 0.05 {below:.3} (binomial band 0.05 +- {:.3}), mean p {mean:.3}, poor (p < 0.0033) {poor}/400",
+                3.0 * (0.05f64 * 0.95 / 400.0).sqrt()
+            );
+        }
+    }
 
     #[test]
     fn mc20_white_dithered() {

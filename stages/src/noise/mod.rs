@@ -2,3 +2,6 @@
 
 pub mod allan;
 pub mod allan_fit;
+
+#[cfg(test)]
+mod allan_fit_tests;

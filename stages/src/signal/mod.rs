@@ -2,6 +2,7 @@
 
 pub mod average;
 pub mod detrend;
+pub mod gaps;
 pub mod harmonic_fit;
 pub mod revolution;
 pub mod revolution_rows;

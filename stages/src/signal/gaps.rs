@@ -1,0 +1,471 @@
+//! `gaps`: the lost rows of a regularly sampled table, counted and timed, and for counter
+//! columns the quantisation step each gap leaves (methods.md 12.7), for `allan_fit`.
+
+use std::sync::Arc;
+
+use arrow::array::{ArrayRef, StringArray, UInt64Array};
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use rayon::prelude::*;
+use sagnac_engine::schema::{field, require_column, sample_rate, unit_of};
+use sagnac_engine::table::f64_array;
+use sagnac_engine::{
+    CreateCtx, ExecCtx, Needs, ParamDoc, ParamError, PlanError, PortDoc, Stage, StageDoc,
+    StageError, StagePlan, Table, TypedFactory,
+};
+use serde::Deserialize;
+
+use crate::columns::numeric_columns;
+use crate::kernels::block_mean::{GridError, grid_index};
+use crate::kernels::lost_samples::{StepMoments, WINDOW_ROWS, gap_step};
+use crate::noise::allan_fit::QUANTUM_KEY_PREFIX;
+use crate::units::{Kind, Unit, factor};
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GapsParams {
+    #[serde(default = "default_time")]
+    pub time: String,
+    #[serde(default)]
+    pub columns: Vec<String>,
+    #[serde(default = "default_list")]
+    pub list: usize,
+}
+
+fn default_time() -> String {
+    "time".into()
+}
+fn default_list() -> usize {
+    5
+}
+
+pub fn factory() -> TypedFactory<GapsParams> {
+    let doc = StageDoc {
+        kind: "gaps".into(),
+        summary: "Lost rows of a regularly sampled table: how many gaps, how many rows, when; for pulse-counter columns the quantisation step each gap leaves in the angle, which `allan_fit` removes from N (methods.md 12.7).".into(),
+        params: vec![
+            ParamDoc::optional("time", "string", "\"time\"", "the time column"),
+            ParamDoc::optional(
+                "columns",
+                "[string]",
+                "[] (none)",
+                "counter columns for the `steps` output: pulse counts (unit `pulse`), or rates that `scale` converted from pulses (it records their pulse weight); the lost increment of each gap is read from the 200 rows on either side",
+            ),
+            ParamDoc::optional("list", "integer", "5", "how many gaps the warning lists with their times"),
+        ],
+        inputs: vec![PortDoc::new("in", "a table with a time column and the sample rate (schema metadata `sample_rate_hz`)")],
+        optional_inputs: 0,
+        outputs: vec![
+            PortDoc::new(
+                "main",
+                "one row `rows, gaps, lost_rows, duration_s, gaps_per_hour`: a gap is a run of lost rows on the sample grid; the duration is the grid's span from the first row to the last",
+            ),
+            PortDoc::new(
+                "steps",
+                "per counter column `channel, gaps, duration_s, step_var_sum, step_var_sum_std, step_var_mean`: the expected sum over the gaps of the squared quantisation step s (pulse^2; 1/6 per gap for independent uniform counter fractions, f (1 - f) for a steady rate advancing f pulse per row beyond whole pulses), the standard deviation of the realised sum about it, and the mean per gap. Empty without `columns`",
+            ),
+        ],
+        example: "[stages.gaps]\ntype = \"gaps\"\ninputs = [\"read\"]\nparams = { columns = [\"gyro_x\", \"gyro_y\", \"gyro_z\"] }\n".into(),
+    };
+    TypedFactory::new(doc, |p: GapsParams, _ctx: &CreateCtx| {
+        let mut seen = std::collections::BTreeSet::new();
+        let errors: Vec<ParamError> = p
+            .columns
+            .iter()
+            .enumerate()
+            .filter(|(_, c)| !seen.insert(c.as_str()))
+            .map(|(i, c)| {
+                ParamError::new(format!("columns[{i}]"), format!("`{c}` is listed twice"))
+            })
+            .collect();
+        if !errors.is_empty() {
+            return Err(errors);
+        }
+        Ok(Box::new(Gaps { params: p }) as Box<dyn Stage>)
+    })
+}
+
+#[derive(Debug)]
+pub struct Gaps {
+    params: GapsParams,
+}
+
+fn main_schema() -> SchemaRef {
+    Arc::new(Schema::new(vec![
+        Field::new("rows", DataType::UInt64, false),
+        Field::new("gaps", DataType::UInt64, false),
+        Field::new("lost_rows", DataType::UInt64, false),
+        field("duration_s", DataType::Float64, Some("s")),
+        field("gaps_per_hour", DataType::Float64, Some("1/h")),
+    ]))
+}
+
+/// The schema of the `steps` output (shared with `allan_fit`, which reads it).
+pub fn steps_schema() -> SchemaRef {
+    Arc::new(Schema::new(vec![
+        Field::new("channel", DataType::Utf8, false),
+        Field::new("gaps", DataType::UInt64, false),
+        field("duration_s", DataType::Float64, Some("s")),
+        field("step_var_sum", DataType::Float64, Some("pulse^2")),
+        field("step_var_sum_std", DataType::Float64, Some("pulse^2")),
+        field("step_var_mean", DataType::Float64, Some("pulse^2")),
+    ]))
+}
+
+/// One gap: the last row before it and the number of rows lost.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Gap {
+    row_before: usize,
+    lost: u64,
+}
+
+/// The gaps of a sample-grid index (strictly increasing).
+fn gaps_of(index: &[u64]) -> Vec<Gap> {
+    index
+        .windows(2)
+        .enumerate()
+        .filter(|(_, w)| w[1] - w[0] > 1)
+        .map(|(r, w)| Gap {
+            row_before: r,
+            lost: w[1] - w[0] - 1,
+        })
+        .collect()
+}
+
+impl Gaps {
+    /// The sample rate and, per counter column, the factor from its values to pulses per row.
+    fn check(&self, schema: &Schema) -> Result<(f64, Vec<f64>), PlanError> {
+        let mut errors = Vec::new();
+        if let Err(e) = require_column(
+            schema,
+            &self.params.time,
+            &[DataType::Float64],
+            Some("time"),
+        ) {
+            errors.push(e);
+        }
+        let fs = sample_rate(schema);
+        if fs.is_none() {
+            errors.push(PlanError::invalid(
+                "the input has no sample rate (schema metadata `sample_rate_hz`); give it in `read`",
+            ));
+        }
+        let mut factors = Vec::new();
+        if !self.params.columns.is_empty() {
+            match numeric_columns(schema, &self.params.columns, "columns") {
+                Err(e) => errors.push(e),
+                Ok(fields) => {
+                    for (i, f) in fields.iter().enumerate() {
+                        match Self::to_pulses(schema, f, fs.unwrap_or(f64::NAN)) {
+                            Ok(k) => factors.push(k),
+                            Err(m) => errors.push(
+                                PlanError::invalid(m).at_param(Some(&format!("columns[{i}]"))),
+                            ),
+                        }
+                    }
+                }
+            }
+        }
+        PlanError::collect(errors)?;
+        Ok((fs.expect("checked"), factors))
+    }
+
+    /// The factor from a column's values to pulses per row.
+    fn to_pulses(schema: &Schema, f: &Field, fs: f64) -> Result<f64, String> {
+        let name = f.name();
+        let unit = unit_of(f).and_then(Unit::parse);
+        match unit {
+            Some(u) if u.kind == Kind::Pulse => Ok(1.0),
+            Some(u) if u.kind == Kind::Rate => {
+                let w = schema
+                    .metadata()
+                    .get(&format!("{QUANTUM_KEY_PREFIX}{name}"))
+                    .and_then(|v| v.trim().parse::<f64>().ok())
+                    .filter(|w| w.is_finite() && *w > 0.0)
+                    .ok_or_else(|| {
+                        format!(
+                            "column `{name}` is a rate without a pulse weight (schema metadata `{QUANTUM_KEY_PREFIX}{name}`, written by `scale` when it converts pulses); give the pulse counts, or the rate `scale` made of them"
+                        )
+                    })?;
+                // deg/h times s is arcsec: pulses per row = rate [deg/h] / fs / w.
+                let to_deg_h = factor(u.name, "deg/h").map_err(|e| e.to_string())?;
+                Ok(to_deg_h / fs / w)
+            }
+            _ => Err(format!(
+                "column `{name}` must be pulse counts (unit `pulse`) or a rate converted from them by `scale`, found unit `{}`",
+                unit_of(f).unwrap_or("(none)")
+            )),
+        }
+    }
+}
+
+impl Stage for Gaps {
+    fn plan(&self, inputs: &[SchemaRef]) -> Result<StagePlan, PlanError> {
+        self.check(&inputs[0])?;
+        let mut needs = self.params.columns.clone();
+        needs.push(self.params.time.clone());
+        Ok(StagePlan::new(vec![main_schema(), steps_schema()])
+            .needs(vec![Needs::Columns {
+                columns: needs,
+                passthrough: false,
+            }])
+            .whole_series())
+    }
+
+    fn run(&self, inputs: &[Table], ctx: &ExecCtx) -> Result<Vec<Table>, StageError> {
+        let input = &inputs[0];
+        let (fs, factors) = self
+            .check(input.schema())
+            .map_err(|e| StageError::Internal(e.to_string()))?;
+        let time_chunks = input.f64_chunks(&self.params.time)?;
+        let time: Vec<&[f64]> = time_chunks.iter().map(|a| a.values().as_ref()).collect();
+        let Some(&t0) = time.iter().find_map(|c| c.first()) else {
+            return Err(StageError::data("the input has no rows"));
+        };
+        let index = grid_index(&time, t0, fs).map_err(|e| match e {
+            GridError::OffGrid { row, time } => StageError::data(format!(
+                "row {row} (time {time} s) is off the {fs} Hz sample grid"
+            )),
+            GridError::NotIncreasing { row, time } => StageError::data(format!(
+                "time does not increase at row {row} (time {time} s)"
+            )),
+        })?;
+        let gaps = gaps_of(&index);
+        let rows = index.len();
+        let span = index.last().expect("non-empty") - index[0] + 1;
+        let duration = span as f64 / fs;
+        let lost: u64 = gaps.iter().map(|g| g.lost).sum();
+        let per_hour = gaps.len() as f64 / duration * 3600.0;
+        if !gaps.is_empty() {
+            let times: Vec<f64> = time.iter().flat_map(|c| c.iter().copied()).collect();
+            let listed: Vec<String> = gaps
+                .iter()
+                .take(self.params.list)
+                .map(|g| {
+                    let rows = if g.lost == 1 { "row" } else { "rows" };
+                    format!(
+                        "{:.3} s ({} {rows})",
+                        times[g.row_before] + 1.0 / fs,
+                        g.lost
+                    )
+                })
+                .collect();
+            let more = if gaps.len() > listed.len() {
+                format!(", and {} more", gaps.len() - listed.len())
+            } else {
+                String::new()
+            };
+            ctx.warn(format!(
+                "{} gaps ({lost} rows lost) in {duration:.1} s, {per_hour:.1} per hour: at {}{more}",
+                gaps.len(),
+                listed.join(", ")
+            ));
+        }
+        let main = Table::from_columns(
+            main_schema(),
+            &[
+                Arc::new(UInt64Array::from_iter_values([rows as u64])),
+                Arc::new(UInt64Array::from_iter_values([gaps.len() as u64])),
+                Arc::new(UInt64Array::from_iter_values([lost])),
+                f64_array(vec![duration]),
+                f64_array(vec![per_hour]),
+            ],
+            ctx.batch_rows,
+        )?;
+
+        let steps: Vec<Result<(f64, f64), StageError>> = self
+            .params
+            .columns
+            .par_iter()
+            .zip(&factors)
+            .map(|(c, &k)| {
+                let counts: Vec<f64> = input.f64_values(c)?.iter().map(|v| v * k).collect();
+                let (mut sum, mut var) = (0.0, 0.0);
+                for g in &gaps {
+                    let r = g.row_before;
+                    let before = &counts[(r + 1).saturating_sub(WINDOW_ROWS)..=r];
+                    let after = &counts[r + 1..(r + 1 + WINDOW_ROWS).min(counts.len())];
+                    let lost = usize::try_from(g.lost).unwrap_or(usize::MAX);
+                    let StepMoments { mean_sq, var_sq } = gap_step(before, after, lost);
+                    sum += mean_sq;
+                    var += var_sq;
+                }
+                Ok((sum, var.sqrt()))
+            })
+            .collect();
+        let mut sums = Vec::new();
+        for s in steps {
+            sums.push(s?);
+        }
+        let n_gaps = gaps.len() as u64;
+        let cols: Vec<ArrayRef> = vec![
+            Arc::new(StringArray::from_iter_values(
+                self.params.columns.iter().map(String::as_str),
+            )),
+            Arc::new(UInt64Array::from_iter_values(
+                self.params.columns.iter().map(|_| n_gaps),
+            )),
+            f64_array(vec![duration; sums.len()]),
+            f64_array(sums.iter().map(|s| s.0).collect()),
+            f64_array(sums.iter().map(|s| s.1).collect()),
+            f64_array(
+                sums.iter()
+                    .map(|s| {
+                        if n_gaps == 0 {
+                            0.0
+                        } else {
+                            s.0 / n_gaps as f64
+                        }
+                    })
+                    .collect(),
+            ),
+        ];
+        let steps = Table::from_columns(steps_schema(), &cols, ctx.batch_rows)?;
+        Ok(vec![main, steps])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::collections::HashMap;
+
+    use arrow::array::Int64Array;
+    use sagnac_engine::schema::SAMPLE_RATE_KEY;
+
+    use super::*;
+    use crate::kernels::lost_samples::{UNIFORM_STEP, steady_step};
+    use crate::signal::test_stage::run_stage;
+
+    /// A 200 Hz counter record at a steady rate of `rate` pulses per row, `rows` rows
+    /// generated, with the rows `dropped` removed; as pulses, with its time column.
+    fn counter(rows: usize, rate: f64, dropped: &[usize]) -> Table {
+        let fs = 200.0;
+        let phi0 = 0.37;
+        let mut time = Vec::new();
+        let mut pulses = Vec::new();
+        for k in 0..rows {
+            if dropped.contains(&k) {
+                continue;
+            }
+            let a = (phi0 + rate * k as f64).floor();
+            let b = (phi0 + rate * (k + 1) as f64).floor();
+            time.push((k + 1) as f64 / fs);
+            pulses.push((b - a) as i64);
+        }
+        let schema = Arc::new(Schema::new_with_metadata(
+            vec![
+                field("time", DataType::Float64, Some("s")),
+                field("gyro_x", DataType::Int64, Some("pulse")),
+            ],
+            HashMap::from([(SAMPLE_RATE_KEY.to_owned(), "200".to_owned())]),
+        ));
+        Table::from_columns(
+            schema,
+            &[f64_array(time), Arc::new(Int64Array::from(pulses))],
+            1000,
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn counts_and_times_the_gaps() {
+        let t = counter(10_000, 0.05, &[1000, 1001, 1002, 5000]);
+        let (out, warnings) = run_stage(&factory(), "list = 1", &[t]).unwrap();
+        let main = &out[0];
+        let u = |c: &str| {
+            main.column(c)
+                .unwrap()
+                .as_any()
+                .downcast_ref::<UInt64Array>()
+                .unwrap()
+                .value(0)
+        };
+        assert_eq!((u("rows"), u("gaps"), u("lost_rows")), (9_996, 2, 4));
+        assert_eq!(main.f64_values("duration_s").unwrap()[0], 50.0);
+        assert!((main.f64_values("gaps_per_hour").unwrap()[0] - 144.0).abs() < 1e-9);
+        // Row 1000 holds (5.000, 5.005]: the first lost row's time is 5.005 s.
+        assert_eq!(warnings.len(), 1, "{warnings:?}");
+        assert!(
+            warnings[0].contains("2 gaps (4 rows lost)")
+                && warnings[0].contains("5.005 s (3 rows)")
+                && warnings[0].contains("and 1 more"),
+            "{warnings:?}"
+        );
+        assert_eq!(out[1].num_rows(), 0, "no columns, no steps");
+    }
+
+    #[test]
+    fn a_record_without_gaps_has_no_warning_and_zero_steps() {
+        let t = counter(4000, 0.3, &[]);
+        let (out, warnings) = run_stage(&factory(), "columns = [\"gyro_x\"]", &[t]).unwrap();
+        assert!(warnings.is_empty(), "{warnings:?}");
+        assert_eq!(out[1].f64_values("step_var_sum").unwrap(), vec![0.0]);
+        assert_eq!(out[1].f64_values("step_var_mean").unwrap(), vec![0.0]);
+    }
+
+    /// A steady counter: each gap's step has the steady moments of the lost increment's
+    /// fraction (here 1 row at 0.05 pulse per row: f = 0.05), not the uniform 1/6.
+    #[test]
+    fn steady_counter_gaps_have_the_steady_step() {
+        let dropped: Vec<usize> = (1..20).map(|k| k * 1000).collect();
+        let t = counter(20_000, 0.05, &dropped);
+        let (out, _) = run_stage(&factory(), "columns = [\"gyro_x\"]", &[t]).unwrap();
+        let steps = &out[1];
+        let mean = steps.f64_values("step_var_mean").unwrap()[0];
+        let want = steady_step(0.05).mean_sq;
+        // The lost increment is read to about 1/200 pulse: g(f) to 0.005.
+        assert!((mean - want).abs() < 0.005, "{mean} vs {want}");
+        assert!(mean < 0.5 * UNIFORM_STEP.mean_sq);
+        let sum = steps.f64_values("step_var_sum").unwrap()[0];
+        assert!((sum - 19.0 * mean).abs() < 1e-9);
+    }
+
+    /// A rate that `scale` made of pulses is turned back into pulses per row with the
+    /// recorded pulse weight; a rate without one, or an angle, is an error naming the column.
+    #[test]
+    fn rates_from_scale_are_read_as_pulses_and_other_columns_are_refused() {
+        let dropped: Vec<usize> = (1..20).map(|k| k * 1000).collect();
+        let pulses = counter(20_000, 0.05, &dropped);
+        let rate = run_stage(
+            &crate::signal::scale::factory(),
+            "columns = [\"gyro_x\"]\nto = \"deg/h\"\npulse_weight_arcsec = 1.5",
+            std::slice::from_ref(&pulses),
+        )
+        .unwrap()
+        .0
+        .remove(0);
+        let a = run_stage(&factory(), "columns = [\"gyro_x\"]", &[pulses])
+            .unwrap()
+            .0;
+        let b = run_stage(
+            &factory(),
+            "columns = [\"gyro_x\"]",
+            std::slice::from_ref(&rate),
+        )
+        .unwrap()
+        .0;
+        let (va, vb) = (
+            a[1].f64_values("step_var_sum").unwrap()[0],
+            b[1].f64_values("step_var_sum").unwrap()[0],
+        );
+        assert!((va - vb).abs() < 1e-9 * va, "{va} vs {vb}");
+        // Without the pulse weight.
+        let bare = Table::from_columns(
+            Arc::new(Schema::new_with_metadata(
+                rate.schema().fields().clone(),
+                HashMap::from([(SAMPLE_RATE_KEY.to_owned(), "200".to_owned())]),
+            )),
+            &[
+                f64_array(rate.f64_values("time").unwrap()),
+                f64_array(rate.f64_values("gyro_x").unwrap()),
+            ],
+            1000,
+        )
+        .unwrap();
+        let e = run_stage(&factory(), "columns = [\"gyro_x\"]", &[bare]).unwrap_err();
+        assert!(e.contains("gyro_x") && e.contains("pulse weight"), "{e}");
+        let e = run_stage(&factory(), "columns = [\"time\"]", &[rate]).unwrap_err();
+        assert!(e.contains("must be pulse counts"), "{e}");
+        let e = run_stage(&factory(), "columns = [\"gyro_x\", \"gyro_x\"]", &[]).unwrap_err();
+        assert!(e.contains("listed twice"), "{e}");
+    }
+}
