@@ -47,7 +47,39 @@ fn column_label(field: &arrow::datatypes::Field) -> String {
     }
 }
 
-/// Prints a table with a header of `name [unit]`.
+/// Widest line a printed table may take before its columns are split into groups.
+const PRINT_MAX_WIDTH: usize = 120;
+
+/// Splits the columns after the first (the row key, repeated in every group) into groups whose
+/// lines fit `max` characters (two of indent, two between columns); a column wider than that
+/// gets a group of its own.
+fn column_groups(widths: &[usize], max: usize) -> Vec<Vec<usize>> {
+    let Some((&key, rest)) = widths.split_first() else {
+        return Vec::new();
+    };
+    let mut groups: Vec<Vec<usize>> = Vec::new();
+    let mut line = 0;
+    for (i, &w) in rest.iter().enumerate() {
+        let c = i + 1;
+        match groups.last_mut() {
+            Some(g) if line + 2 + w <= max => {
+                g.push(c);
+                line += 2 + w;
+            }
+            _ => {
+                groups.push(vec![0, c]);
+                line = 2 + key + 2 + w;
+            }
+        }
+    }
+    if groups.is_empty() {
+        groups.push(vec![0]);
+    }
+    groups
+}
+
+/// Prints a table with a header of `name [unit]`; a table wider than 120 characters is
+/// printed in groups of columns, each led by the first column.
 pub fn print_table(name: &str, table: &Table) {
     let schema = table.schema();
     let headers: Vec<String> = schema.fields().iter().map(|f| column_label(f)).collect();
@@ -67,17 +99,21 @@ pub fn print_table(name: &str, table: &Table) {
         })
         .collect();
     outln!("{name}");
-    let line = |cells: &[String]| {
-        cells
+    let line = |cells: &[String], group: &[usize]| {
+        group
             .iter()
-            .zip(&widths)
-            .map(|(c, w)| format!("{c:>w$}"))
+            .map(|&c| format!("{:>w$}", cells[c], w = widths[c]))
             .collect::<Vec<_>>()
             .join("  ")
     };
-    outln!("  {}", line(&headers));
-    for r in &rows {
-        outln!("  {}", line(r));
+    for (k, group) in column_groups(&widths, PRINT_MAX_WIDTH).iter().enumerate() {
+        if k > 0 {
+            outln!();
+        }
+        outln!("  {}", line(&headers, group));
+        for r in &rows {
+            outln!("  {}", line(r, group));
+        }
     }
     outln!();
 }
@@ -192,4 +228,30 @@ pub fn print_stage_doc(doc: &StageDoc, origin: &str) {
         outln!("  {}: {}", p.name, p.doc);
     }
     outln!("\nexample:\n{}", doc.example);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::column_groups;
+
+    #[test]
+    fn wide_tables_are_split_into_groups_led_by_the_first_column() {
+        // Narrow: one group of every column.
+        assert_eq!(column_groups(&[7, 5, 5], 120), vec![vec![0, 1, 2]]);
+        // Each line is 2 + 7 + (2 + 30) * k: three columns of 30 fit in 120, the fourth not.
+        let w = [7, 30, 30, 30, 30, 30];
+        let groups = column_groups(&w, 120);
+        assert_eq!(groups, vec![vec![0, 1, 2, 3], vec![0, 4, 5]]);
+        for g in &groups {
+            let len = 2 + g.iter().map(|&c| w[c]).sum::<usize>() + 2 * (g.len() - 1);
+            assert!(len <= 120, "{g:?}: {len}");
+        }
+        // A column wider than the limit still gets printed, alone with the key.
+        assert_eq!(
+            column_groups(&[3, 200, 4], 120),
+            vec![vec![0, 1], vec![0, 2]]
+        );
+        assert_eq!(column_groups(&[3], 120), vec![vec![0]]);
+        assert!(column_groups(&[], 120).is_empty());
+    }
 }

@@ -547,67 +547,250 @@ fn lost_samples_monte_carlo() {
     }
 }
 
-/// The shipped rate-biased recipe on simulated records (the simulator's defaults for the
-/// mode, bias instability off as in the recipe's study): the fit table's quality columns and
-/// the notes, for the report.
-#[test]
-#[ignore = "exploration: several 2-hour simulated records through the whole recipe"]
-fn explore_rate_biased_recipe_quality() {
-    let recipe = std::fs::read_to_string(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../pipelines/arw_rate_biased.toml"
+// ------------------------------------------------------------------------------------------
+// The recipes on the simulator, with `gaps` wired in
+// ------------------------------------------------------------------------------------------
+
+/// A shipped recipe with the simulator (`sim`, TOML inline-table body) as its source stage
+/// `source`, the fit's `tau_min` replaced when asked, and, when `gaps_on` names a stage, a
+/// `gaps` stage on it whose `steps` table is the fit's second input: the lines the lead adds
+/// to the recipes.
+fn recipe_on_sim(file: &str, source: &str, sim: &str, gaps_on: Option<&str>) -> String {
+    let recipe = std::fs::read_to_string(format!(
+        "{}/../pipelines/{file}",
+        env!("CARGO_MANIFEST_DIR")
     ))
     .unwrap();
+    let head = format!("[stages.{source}]");
+    let start = recipe.find(&head).unwrap();
+    let end = start + recipe[start..].find("\n\n").unwrap() + 1;
+    let mut text = format!(
+        "{}{head}\ntype = \"simulate\"\nparams = {{ {sim} }}\n{}",
+        &recipe[..start],
+        &recipe[end..]
+    )
+    .replace("[results]\nkeep = [", "[results]\nkeep = [\"fit\", ");
+    if let Ok(t) = std::env::var("SAGNAC_EXPLORE_TAU_MIN") {
+        text = text.replace("tau_min = 64.0", &format!("tau_min = {t}"));
+    }
+    if let Some(on) = gaps_on {
+        let fit = text
+            .find("[stages.fit]\ntype = \"allan_fit\"\ninputs = [\"adev\"]")
+            .unwrap();
+        text.insert_str(
+            fit,
+            &format!(
+                "[stages.gaps]\ntype = \"gaps\"\ninputs = [\"{on}\"]\nparams = {{ columns = [\"gyro_x\", \"gyro_y\", \"gyro_z\"] }}\n\n"
+            ),
+        );
+        text = text.replace(
+            "[stages.fit]\ntype = \"allan_fit\"\ninputs = [\"adev\"]",
+            "[stages.fit]\ntype = \"allan_fit\"\ninputs = [\"adev\", \"gaps.steps\"]",
+        );
+    }
+    text
+}
+
+/// Runs a recipe text; the `fit` table, the warnings and the notes.
+fn run_recipe(text: &str) -> (Table, Vec<String>, Vec<String>) {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("recipe.toml");
+    std::fs::write(&file, text).unwrap();
+    let planned = sagnac_engine::runner::prepare(&file, &[], &crate::builtin_registry(), false)
+        .unwrap_or_else(|d| panic!("{d}"));
+    let out = sagnac_engine::exec::execute_into(
+        &planned,
+        &[],
+        65_536,
+        Some(dir.path()),
+        &sagnac_engine::exec::NoProgress,
+    )
+    .unwrap_or_else(|e| panic!("{e}"));
+    let fit = out
+        .results
+        .iter()
+        .find(|(n, _)| n == "fit")
+        .unwrap()
+        .1
+        .clone();
+    (fit, out.warnings.clone(), out.notes.clone())
+}
+
+fn dithered_sim(seed: u64, pulse: f64, drops_per_hour: f64) -> String {
+    format!(
+        "seed = {seed}, duration_s = 7200.0, mode = \"dithered\", accelerometers = false, pulse_weight_arcsec = [{pulse}, {pulse}, {pulse}], drop_rate_per_hour = {drops_per_hour}"
+    )
+}
+
+fn rate_biased_sim(seed: u64, pulse: f64, drops_per_hour: f64, duration_s: f64) -> String {
+    format!(
+        "seed = {seed}, duration_s = {duration_s}, mode = \"rate_biased\", inner_rate_deg_s = 60.0, accelerometers = false, bias_instability_deg_h = [0.0, 0.0, 0.0], pulse_weight_arcsec = [{pulse}, {pulse}, {pulse}], drop_rate_per_hour = {drops_per_hour}"
+    )
+}
+
+/// The dithered recipe on a 2-hour simulated record losing one row per 50 s on average
+/// (72 per hour, 1 arcsec pulses): the gaps' part is removed and every gyro's N is inside its
+/// 3 sigma; on the same record without losses, wiring `gaps` in changes no N.
+#[test]
+fn the_dithered_recipe_removes_what_lost_samples_add() {
+    let sim = dithered_sim(21, 1.0, 72.0);
+    let (fit, warnings, _) = run_recipe(&recipe_on_sim(
+        "arw_dithered.toml",
+        "raw",
+        &sim,
+        Some("rate"),
+    ));
+    assert!(
+        warnings
+            .iter()
+            .any(|w| w.starts_with("gaps: ") && w.contains("per hour")),
+        "{warnings:?}"
+    );
+    let n = fit.f64_values("N").unwrap();
+    let e = fit.f64_values("N_err").unwrap();
+    let measured = fit.f64_values("N_measured").unwrap();
+    for g in 0..3 {
+        assert!(
+            measured[g] > n[g],
+            "gyro {g}: the gaps raise the measured N"
+        );
+        assert!(
+            (n[g] - 0.001).abs() <= 3.0 * e[g],
+            "gyro {g}: N = {} +- {} (measured {})",
+            n[g],
+            e[g],
+            measured[g]
+        );
+    }
+    let clean = dithered_sim(21, 1.0, 0.0);
+    let (plain, _, _) = run_recipe(&recipe_on_sim("arw_dithered.toml", "raw", &clean, None));
+    let (wired, warnings, _) = run_recipe(&recipe_on_sim(
+        "arw_dithered.toml",
+        "raw",
+        &clean,
+        Some("rate"),
+    ));
+    assert!(
+        !warnings.iter().any(|w| w.starts_with("gaps: ")),
+        "{warnings:?}"
+    );
+    assert_eq!(f64_bits(&plain, "N"), f64_bits(&wired, "N"));
+    assert_eq!(f64_bits(&plain, "N_err"), f64_bits(&wired, "N_err"));
+    assert_eq!(wired.f64_values("N_gap").unwrap(), vec![0.0; 3]);
+}
+
+/// The recipes over seeds with one lost row per 50 s on average: bias, scatter and coverage
+/// of N (corrected, and as measured), per mode and pulse weight, for the report.
+#[test]
+#[ignore = "study: 2 modes x 2 pulse weights x 12 two-hour simulated records"]
+fn lost_samples_study_on_the_recipes() {
+    let runs = 12u64;
+    for (mode, pulse) in [
+        ("dithered", 1.0),
+        ("dithered", 3.0),
+        ("rate_biased", 1.0),
+        ("rate_biased", 3.0),
+    ] {
+        let (mut z, mut err, mut raw_err, mut sig, mut poor) = (vec![], vec![], vec![], vec![], 0);
+        for seed in 0..runs {
+            let (text, truth) = if mode == "dithered" {
+                (
+                    recipe_on_sim(
+                        "arw_dithered.toml",
+                        "raw",
+                        &dithered_sim(300 + seed, pulse, 72.0),
+                        Some("rate"),
+                    ),
+                    0.001,
+                )
+            } else {
+                (
+                    recipe_on_sim(
+                        "arw_rate_biased.toml",
+                        "read",
+                        &rate_biased_sim(300 + seed, pulse, 72.0, 7200.0),
+                        Some("revolution"),
+                    ),
+                    0.00033,
+                )
+            };
+            let (fit, _, _) = run_recipe(&text);
+            let n = fit.f64_values("N").unwrap();
+            let e = fit.f64_values("N_err").unwrap();
+            let m = fit.f64_values("N_measured").unwrap();
+            for g in 0..3 {
+                z.push((n[g] - truth) / e[g]);
+                err.push((n[g] - truth) / truth);
+                raw_err.push((m[g] - truth) / truth);
+                sig.push(e[g] / truth);
+            }
+            poor += (0..3)
+                .filter(|&g| string_at(&fit, "quality", g) == "poor")
+                .count();
+        }
+        let k = z.len() as f64;
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+        let sd = |v: &[f64]| {
+            let m = mean(v);
+            (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (v.len() - 1) as f64).sqrt()
+        };
+        eprintln!(
+            "{mode}, {pulse} arcsec: N {:+.1} % (SE {:.1} %, scatter {:.1} %), measured {:+.1} %; mean sigma {:.1} %; inside 1 sigma {:.0} %, 3 sigma {}/{}; poor fits {poor}",
+            100.0 * mean(&err),
+            100.0 * sd(&err) / k.sqrt(),
+            100.0 * sd(&err),
+            100.0 * mean(&raw_err),
+            100.0 * mean(&sig),
+            100.0 * z.iter().filter(|v| v.abs() <= 1.0).count() as f64 / k,
+            z.iter().filter(|v| v.abs() <= 3.0).count(),
+            z.len(),
+        );
+    }
+}
+
+fn string_at(t: &Table, c: &str, row: usize) -> String {
+    let a = t.column(c).unwrap();
+    a.as_any()
+        .downcast_ref::<StringArray>()
+        .unwrap()
+        .value(row)
+        .to_owned()
+}
+
+/// The shipped rate-biased recipe on simulated records (the simulator's defaults for the
+/// mode, bias instability off as in the recipe's study): the fit table's quality columns and
+/// the notes, for the report. `SAGNAC_EXPLORE_S` sets the duration, `SAGNAC_EXPLORE_TAU_MIN`
+/// the fit's tau_min.
+#[test]
+#[ignore = "exploration: four simulated records through the whole recipe"]
+fn explore_rate_biased_recipe_quality() {
     let duration: f64 = std::env::var("SAGNAC_EXPLORE_S")
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(7200.0);
     for seed in 1..=4u64 {
-        let start = recipe.find("[stages.read]").unwrap();
-        let end = start + recipe[start..].find("\n\n").unwrap() + 1;
-        let sim = format!(
-            "[stages.read]\ntype = \"simulate\"\nparams = {{ seed = {seed}, duration_s = {duration}, mode = \"rate_biased\", inner_rate_deg_s = 60.0, accelerometers = false, bias_instability_deg_h = [0.0, 0.0, 0.0] }}\n"
+        let text = recipe_on_sim(
+            "arw_rate_biased.toml",
+            "read",
+            &rate_biased_sim(seed, 1.0, 0.0, duration),
+            None,
         );
-        let text = format!("{}{sim}{}", &recipe[..start], &recipe[end..])
-            .replace("[results]\nkeep = [", "[results]\nkeep = [\"fit\", ")
-            .replace(
-                "tau_min = 64.0",
-                &format!(
-                    "tau_min = {}",
-                    std::env::var("SAGNAC_EXPLORE_TAU_MIN").unwrap_or_else(|_| "64.0".into())
-                ),
-            );
-        let dir = tempfile::tempdir().unwrap();
-        let file = dir.path().join("rb.toml");
-        std::fs::write(&file, text).unwrap();
-        let planned = sagnac_engine::runner::prepare(&file, &[], &crate::builtin_registry(), false)
-            .unwrap_or_else(|d| panic!("{d}"));
-        let out = sagnac_engine::exec::execute_into(
-            &planned,
-            &[],
-            65_536,
-            Some(dir.path()),
-            &sagnac_engine::exec::NoProgress,
-        )
-        .unwrap_or_else(|e| panic!("{e}"));
-        let fit = &out.results.iter().find(|(n, _)| n == "fit").unwrap().1;
+        let (fit, warnings, notes) = run_recipe(&text);
         let n = fit.f64_values("N").unwrap();
         let e = fit.f64_values("N_err").unwrap();
         let c = fit.f64_values("chi2_dof").unwrap();
         let p = fit.f64_values("p_value").unwrap();
-        let fl = fit.f64_values("floor").unwrap();
         for g in 0..3 {
             eprintln!(
-                "seed {seed} gyro {g}: N = {:.6} +- {:.6} ({:+.1} sigma), chi2/dof {:.2}, p {:.3}, floor {:.3}",
+                "seed {seed} gyro {g}: N = {:.6} +- {:.6} ({:+.1} sigma), chi2/dof {:.2}, p {:.3}",
                 n[g],
                 e[g],
                 (n[g] - 0.00033) / e[g],
                 c[g],
-                p[g],
-                fl[g]
+                p[g]
             );
         }
-        for m in out.notes.iter().chain(&out.warnings) {
+        for m in notes.iter().chain(&warnings) {
             if m.starts_with("fit:") {
                 eprintln!("  {m}");
             }
