@@ -760,7 +760,7 @@ fn string_at(t: &Table, c: &str, row: usize) -> String {
 /// The shipped rate-biased recipe on simulated records (the simulator's defaults for the
 /// mode, bias instability off as in the recipe's study): the fit table's quality columns and
 /// the notes, for the report. `SAGNAC_EXPLORE_S` sets the duration, `SAGNAC_EXPLORE_TAU_MIN`
-/// the fit's tau_min.
+/// the fit's `tau_min`.
 #[test]
 #[ignore = "exploration: four simulated records through the whole recipe"]
 fn explore_rate_biased_recipe_quality() {

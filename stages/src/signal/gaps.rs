@@ -15,8 +15,9 @@ use sagnac_engine::{
 use serde::Deserialize;
 
 use crate::columns::numeric_columns;
-use crate::kernels::block_mean::{GridError, grid_index};
+use crate::kernels::block_mean::GridError;
 use crate::kernels::lost_samples::{StepMoments, WINDOW_ROWS, gap_step};
+use crate::kernels::rounding;
 use crate::noise::allan_fit::QUANTUM_KEY_PREFIX;
 use crate::units::{Kind, Unit, factor};
 
@@ -118,17 +119,33 @@ struct Gap {
     lost: u64,
 }
 
-/// The gaps of a sample-grid index (strictly increasing).
-fn gaps_of(index: &[u64]) -> Vec<Gap> {
-    index
-        .windows(2)
-        .enumerate()
-        .filter(|(_, w)| w[1] - w[0] > 1)
-        .map(|(r, w)| Gap {
-            row_before: r,
-            lost: w[1] - w[0] - 1,
-        })
-        .collect()
+/// The gaps of a time column on the `fs` sample grid started by its first row, and the grid
+/// span (first to last row, in samples). One pass over the chunks, without the grid index of
+/// every row (a 5 h record at 200 Hz would need 29 MB for it); a row off the grid or not
+/// after its predecessor is reported as `grid_index` would.
+fn gaps_of(chunks: &[&[f64]], t0: f64, fs: f64) -> Result<(Vec<Gap>, u64), GridError> {
+    let mut gaps = Vec::new();
+    let mut prev: Option<f64> = None;
+    for (row, &time) in chunks.iter().flat_map(|c| c.iter()).enumerate() {
+        let x = (time - t0) * fs;
+        let k = rounding::nearest(x);
+        if !(x.is_finite() && (x - k).abs() <= 0.25 && k >= 0.0) {
+            return Err(GridError::OffGrid { row, time });
+        }
+        if let Some(p) = prev {
+            if k <= p {
+                return Err(GridError::NotIncreasing { row, time });
+            }
+            if k - p > 1.0 {
+                gaps.push(Gap {
+                    row_before: row - 1,
+                    lost: (k - p - 1.0) as u64,
+                });
+            }
+        }
+        prev = Some(k);
+    }
+    Ok((gaps, prev.map_or(0, |p| p as u64 + 1)))
 }
 
 impl Gaps {
@@ -221,7 +238,7 @@ impl Stage for Gaps {
         let Some(&t0) = time.iter().find_map(|c| c.first()) else {
             return Err(StageError::data("the input has no rows"));
         };
-        let index = grid_index(&time, t0, fs).map_err(|e| match e {
+        let (gaps, span) = gaps_of(&time, t0, fs).map_err(|e| match e {
             GridError::OffGrid { row, time } => StageError::data(format!(
                 "row {row} (time {time} s) is off the {fs} Hz sample grid"
             )),
@@ -229,26 +246,17 @@ impl Stage for Gaps {
                 "time does not increase at row {row} (time {time} s)"
             )),
         })?;
-        let gaps = gaps_of(&index);
-        let rows = index.len();
-        let span = index.last().expect("non-empty") - index[0] + 1;
+        let rows = input.num_rows();
         let duration = span as f64 / fs;
         let lost: u64 = gaps.iter().map(|g| g.lost).sum();
         let per_hour = gaps.len() as f64 / duration * 3600.0;
         if !gaps.is_empty() {
-            let times: Vec<f64> = time.iter().flat_map(|c| c.iter().copied()).collect();
-            let listed: Vec<String> = gaps
-                .iter()
-                .take(self.params.list)
-                .map(|g| {
-                    let rows = if g.lost == 1 { "row" } else { "rows" };
-                    format!(
-                        "{:.3} s ({} {rows})",
-                        times[g.row_before] + 1.0 / fs,
-                        g.lost
-                    )
-                })
-                .collect();
+            let mut listed = Vec::new();
+            for g in gaps.iter().take(self.params.list) {
+                let t = input.f64_range(&self.params.time, g.row_before..g.row_before + 1)?[0];
+                let rows = if g.lost == 1 { "row" } else { "rows" };
+                listed.push(format!("{:.3} s ({} {rows})", t + 1.0 / fs, g.lost));
+            }
             let more = if gaps.len() > listed.len() {
                 format!(", and {} more", gaps.len() - listed.len())
             } else {
@@ -278,12 +286,15 @@ impl Stage for Gaps {
             .par_iter()
             .zip(&factors)
             .map(|(c, &k)| {
-                let counts: Vec<f64> = input.f64_values(c)?.iter().map(|v| v * k).collect();
+                // Only the rows around each gap are read (and converted to pulses).
                 let (mut sum, mut var) = (0.0, 0.0);
                 for g in &gaps {
                     let r = g.row_before;
-                    let before = &counts[(r + 1).saturating_sub(WINDOW_ROWS)..=r];
-                    let after = &counts[r + 1..(r + 1 + WINDOW_ROWS).min(counts.len())];
+                    let lo = (r + 1).saturating_sub(WINDOW_ROWS);
+                    let hi = (r + 1 + WINDOW_ROWS).min(rows);
+                    let counts: Vec<f64> =
+                        input.f64_range(c, lo..hi)?.iter().map(|v| v * k).collect();
+                    let (before, after) = counts.split_at(r + 1 - lo);
                     let lost = usize::try_from(g.lost).unwrap_or(usize::MAX);
                     let StepMoments { mean_sq, var_sq } = gap_step(before, after, lost);
                     sum += mean_sq;
@@ -391,6 +402,29 @@ mod tests {
             "{warnings:?}"
         );
         assert_eq!(out[1].num_rows(), 0, "no columns, no steps");
+    }
+
+    /// A time column off the grid, or going back, is an error naming the row.
+    #[test]
+    fn an_irregular_time_column_is_an_error_naming_the_row() {
+        let schema = Arc::new(Schema::new_with_metadata(
+            vec![field("time", DataType::Float64, Some("s"))],
+            HashMap::from([(SAMPLE_RATE_KEY.to_owned(), "200".to_owned())]),
+        ));
+        for (times, want) in [
+            (
+                vec![0.005, 0.010, 0.0166, 0.020],
+                "row 2 (time 0.0166 s) is off the 200 Hz",
+            ),
+            (
+                vec![0.005, 0.010, 0.010, 0.020],
+                "time does not increase at row 2",
+            ),
+        ] {
+            let t = Table::from_columns(schema.clone(), &[f64_array(times)], 2).unwrap();
+            let e = run_stage(&factory(), "", &[t]).unwrap_err();
+            assert!(e.contains(want), "{e}");
+        }
     }
 
     #[test]
