@@ -18,7 +18,13 @@
 //! (skewed at the long taus, where they have few degrees of freedom), the active terms were
 //! selected by the data and `C` is evaluated at the fitted model, so the distribution is only
 //! approximately `chi2(n - p)`; the tests show by simulation that the p-value is close to
-//! uniform on data that follow the model.
+//! uniform on data that follow the model (over 400 five-hour records of white angle noise and
+//! ARW, 4.3 to 5.5 % of the p-values fall below 0.05, the binomial band being 5 +- 3.3 %).
+//! When the fit's automatic quantisation floor is active (a counter's deterministic pattern at
+//! the quantisation-dominated taus), those points carry their own excess misfit as model
+//! error, so the chi-square tests the rest of the model and is small on counter data (mean p
+//! 0.95 to 0.99 over 400 records): the quality flags what the model cannot absorb, not the
+//! counter's known pattern.
 
 use nalgebra::{DMatrix, DVector};
 use statrs::distribution::{ChiSquared, ContinuousCDF};

@@ -178,14 +178,14 @@ pub fn factory() -> TypedFactory<AllanFitParams> {
             PortDoc::new("in", "an `allan` table (`channel, tau, m, n, adev, ...`) in a rate unit"),
             PortDoc::new(
                 "gaps",
-                "optional: the `gaps` stage's `steps` table (per channel, the steps read from the counts around each gap), or its `main` table (every step taken as uniform: E s^2 = 1/6); the channels' pulse weights come from this stage's input metadata, as for `quantisation = \"pulse_weight\"`",
+                "the `gaps` stage's `steps` table (per channel, the steps read from the counts around each gap), or its `main` table (every step taken as uniform: E s^2 = 1/6); the channels' pulse weights come from this stage's input metadata, as for `quantisation = \"pulse_weight\"`",
             ),
         ],
         optional_inputs: 1,
         outputs: vec![
             PortDoc::new(
                 "main",
-                "`channel, Q, N, B, K, R, Q_err, N_err, B_err, K_err, R_err` (arcsec, deg/sqrt(h), deg/h, deg/h/sqrt(h), deg/h^2; 1-sigma) plus fit diagnostics `chi2, dof, n_points, tau_min, tau_max, floor, weighting` (chi2 = sum of the fit's weights times squared residuals), the fit quality `chi2_dof, p_value, quality` (generalised chi-square of the points under their modelled covariance per degree of freedom, its p-value, and good / poor / untested (no degree of freedom left); poor = p below 1 - 0.99^(1/channels), whose errors are widened by the Birge ratio sqrt(chi2_dof)), `quantisation_source` (pulse_weight / given: Q held and the short taus agree; estimated: Q fitted), and with the `gaps` input `N_measured, N_gap, N_gap_err, lost_samples`",
+                "`channel, Q, N, B, K, R, Q_err, N_err, B_err, K_err, R_err` (arcsec, deg/sqrt(h), deg/h, deg/h/sqrt(h), deg/h^2; 1-sigma) plus fit diagnostics `chi2, dof, n_points, tau_min, tau_max, floor, weighting` (chi2 = sum of the fit's weights times squared residuals), the fit quality `chi2_dof, p_value, quality`: the generalised chi-square r^T C^-1 r of the fitted points under their modelled (spectral) covariance C, per degree of freedom (points less estimated terms), since Allan points at neighbouring taus are strongly correlated and a sum of independent squared residuals is not chi-square distributed; its p-value; good / poor / untested (no degree of freedom left). Poor is p below 1 - 0.99^(1/channels) (0.0033 for three gyros: a run whose every channel follows the model warns with probability 1 %); a poor fit is a warning, and its covariance is multiplied by chi2_dof when above 1, so its errors grow by the Birge ratio sqrt(chi2_dof), `quantisation_source` (pulse_weight / given: Q held and the short taus agree; estimated: Q fitted), and with the `gaps` input `N_measured, N_gap, N_gap_err, lost_samples`",
             ),
             PortDoc::new(
                 "curve",

@@ -351,6 +351,7 @@ fn table_jitter_is_caught_and_n_stays_inside_its_uncertainty() {
         let o = rate_biased_fit(&c);
         assert_eq!(o.source, "estimated", "jitter {jitter}: {:?}", o.warnings);
         let w = o.warnings.join("\n");
+        eprintln!("{w}");
         assert!(
             w.contains("channel `g`") && w.contains("measured Q") && w.contains("Q is fitted"),
             "{w}"
