@@ -599,9 +599,8 @@ impl AllanFitStage {
                 let mut free = options.clone();
                 free.fixed[0] = None;
                 let what = format!(
-                    "channel `{name}`: the Allan variance at tau {}-{} s is {:.2} times {held} (measured Q {:.3} arcsec), beyond the {:.2} a counter at a constant rate can reach there, plus {Z_TEST} sigma ({:.2}): more white angle noise than the counter makes (turntable jitter?)",
-                    fmt_tau(c.tau_range.0),
-                    fmt_tau(c.tau_range.1),
+                    "channel `{name}`: the Allan variance at tau {} s is {:.2} times {held} (measured Q {:.3} arcsec), beyond the {:.2} a counter at a constant rate can reach there, plus {Z_TEST} sigma ({:.2}): more white angle noise than the counter makes (turntable jitter?)",
+                    fmt_range(c.tau_range),
                     c.ratio,
                     c.measured_q(q),
                     1.0 + c.allowance,
@@ -646,9 +645,8 @@ impl AllanFitStage {
                 "its uncertainties are kept (chi2/dof <= 1)".to_owned()
             };
             warnings.push(format!(
-                "channel `{name}`: poor fit at tau {}-{} s: chi2/dof = {:.2} on {} degrees of freedom, p = {:.2e} (poor below {:.4}): the model does not describe the Allan deviation there; {widened}",
-                fmt_tau(lo),
-                fmt_tau(hi),
+                "channel `{name}`: poor fit at tau {} s: chi2/dof = {:.2} on {} degrees of freedom, p = {:.2e} (poor below {:.4}): the model does not describe the Allan deviation there; {widened}",
+                fmt_range((lo, hi)),
                 b,
                 qf.dof,
                 qf.p_value,
@@ -707,6 +705,15 @@ impl AllanFitStage {
             series_s: d.series_s,
             warnings,
         })
+    }
+}
+
+/// A tau range for messages: `lo-hi`, or one tau.
+fn fmt_range((lo, hi): (f64, f64)) -> String {
+    if lo == hi {
+        fmt_tau(lo)
+    } else {
+        format!("{}-{}", fmt_tau(lo), fmt_tau(hi))
     }
 }
 
