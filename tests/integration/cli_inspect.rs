@@ -302,7 +302,7 @@ fn sync_delay(dir: &Path, file: &str) -> Value {
         [stages.read]\ntype = \"read\"\nparams = { path = \"${input}\" }\n\
         [stages.scale]\ntype = \"scale\"\ninputs = [\"read\"]\n\
         params = { columns = [\"gyro_x\", \"gyro_y\", \"gyro_z\"], to = \"deg/h\" }\n\
-        [stages.sync]\ntype = \"sync\"\ninputs = [\"scale\"]\nparams = {}\n\
+        [stages.sync]\ntype = \"sync\"\ninputs = [\"scale\"]\nparams = { fallback_delay_s = 0.0 }\n\
         [results]\nkeep = [\"sync.delay\"]\n";
     write(dir, "sync.toml", pipeline);
     let out = format!("out-{file}");
@@ -337,8 +337,14 @@ fn inspect_and_sync_decide_alike() {
             "dropped_rows=[3000]",
         ],
     );
-    // After the rest the table creeps at 0.02 deg/s: a rate change, but too small. (A table
-    // at rest throughout stops `sync` itself: its delay fit's regressors are then dependent.)
+    // After the rest the table creeps at 0.02 deg/s: a rate change, but too small. A table at
+    // rest throughout is not observable either, and `sync` goes on with the given delay.
+    simulate(
+        dir.path(),
+        "rest.parquet",
+        "dithered",
+        &["duration_s=60", "accelerometers=false"],
+    );
     simulate(
         dir.path(),
         "slow.parquet",
@@ -349,7 +355,11 @@ fn inspect_and_sync_decide_alike() {
             "inner_rate_deg_s=0.02",
         ],
     );
-    for (file, observable) in [("spin.parquet", true), ("slow.parquet", false)] {
+    for (file, observable) in [
+        ("spin.parquet", true),
+        ("slow.parquet", false),
+        ("rest.parquet", false),
+    ] {
         let r = inspect_json(dir.path(), file, &[]);
         let d = sync_delay(dir.path(), file);
         assert_eq!(r["delay"]["observable"], observable, "{file}");
@@ -364,7 +374,13 @@ fn inspect_and_sync_decide_alike() {
         );
         if !observable {
             let reason = r["delay"]["reason"].as_str().unwrap();
-            assert!(reason.contains("changes too little"), "{reason}");
+            let why = if file == "rest.parquet" {
+                "never changes"
+            } else {
+                "changes too little"
+            };
+            assert!(reason.contains(why), "{file}: {reason}");
+            assert_eq!(d["source"], "given", "{file}: {d}");
         }
     }
 }
