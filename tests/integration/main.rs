@@ -10,3 +10,4 @@ mod common;
 mod compare_modes;
 mod plot;
 mod plugins;
+mod robust_arw_study;

@@ -553,10 +553,9 @@ fn lost_samples_monte_carlo() {
 // ------------------------------------------------------------------------------------------
 
 /// A shipped recipe with the simulator (`sim`, TOML inline-table body) as its source stage
-/// `source`, the fit's `tau_min` replaced when asked, and, when `gaps_on` names a stage, a
-/// `gaps` stage on it whose `steps` table is the fit's second input: the lines the lead adds
-/// to the recipes.
-fn recipe_on_sim(file: &str, source: &str, sim: &str, gaps_on: Option<&str>) -> String {
+/// `source`, the fit's `tau_min` replaced when asked, and, unless `gaps` is set, without its
+/// `gaps` stage (the fit then reads the Allan table alone, as before the recipes had one).
+fn recipe_on_sim(file: &str, source: &str, sim: &str, gaps: bool) -> String {
     let recipe = std::fs::read_to_string(format!(
         "{}/../pipelines/{file}",
         env!("CARGO_MANIFEST_DIR")
@@ -574,20 +573,15 @@ fn recipe_on_sim(file: &str, source: &str, sim: &str, gaps_on: Option<&str>) -> 
     if let Ok(t) = std::env::var("SAGNAC_EXPLORE_TAU_MIN") {
         text = text.replace("tau_min = 64.0", &format!("tau_min = {t}"));
     }
-    if let Some(on) = gaps_on {
-        let fit = text
-            .find("[stages.fit]\ntype = \"allan_fit\"\ninputs = [\"adev\"]")
-            .unwrap();
-        text.insert_str(
-            fit,
-            &format!(
-                "[stages.gaps]\ntype = \"gaps\"\ninputs = [\"{on}\"]\nparams = {{ columns = [\"gyro_x\", \"gyro_y\", \"gyro_z\"] }}\n\n"
-            ),
-        );
-        text = text.replace(
-            "[stages.fit]\ntype = \"allan_fit\"\ninputs = [\"adev\"]",
-            "[stages.fit]\ntype = \"allan_fit\"\ninputs = [\"adev\", \"gaps.steps\"]",
-        );
+    if !gaps {
+        let start = text
+            .find("[stages.gaps]")
+            .expect("the recipe has a gaps stage");
+        let end = start + text[start..].find("\n\n").unwrap() + 2;
+        text.replace_range(start..end, "");
+        let wired = "inputs = [\"adev\", \"gaps.steps\"]";
+        assert!(text.contains(wired), "the fit reads gaps.steps");
+        text = text.replace(wired, "inputs = [\"adev\"]");
     }
     text
 }
@@ -635,12 +629,7 @@ fn rate_biased_sim(seed: u64, pulse: f64, drops_per_hour: f64, duration_s: f64) 
 #[test]
 fn the_dithered_recipe_removes_what_lost_samples_add() {
     let sim = dithered_sim(21, 1.0, 72.0);
-    let (fit, warnings, _) = run_recipe(&recipe_on_sim(
-        "arw_dithered.toml",
-        "raw",
-        &sim,
-        Some("rate"),
-    ));
+    let (fit, warnings, _) = run_recipe(&recipe_on_sim("arw_dithered.toml", "raw", &sim, true));
     assert!(
         warnings
             .iter()
@@ -664,13 +653,8 @@ fn the_dithered_recipe_removes_what_lost_samples_add() {
         );
     }
     let clean = dithered_sim(21, 1.0, 0.0);
-    let (plain, _, _) = run_recipe(&recipe_on_sim("arw_dithered.toml", "raw", &clean, None));
-    let (wired, warnings, _) = run_recipe(&recipe_on_sim(
-        "arw_dithered.toml",
-        "raw",
-        &clean,
-        Some("rate"),
-    ));
+    let (plain, _, _) = run_recipe(&recipe_on_sim("arw_dithered.toml", "raw", &clean, false));
+    let (wired, warnings, _) = run_recipe(&recipe_on_sim("arw_dithered.toml", "raw", &clean, true));
     assert!(
         !warnings.iter().any(|w| w.starts_with("gaps: ")),
         "{warnings:?}"
@@ -700,7 +684,7 @@ fn lost_samples_study_on_the_recipes() {
                         "arw_dithered.toml",
                         "raw",
                         &dithered_sim(300 + seed, pulse, 72.0),
-                        Some("rate"),
+                        true,
                     ),
                     0.001,
                 )
@@ -710,7 +694,7 @@ fn lost_samples_study_on_the_recipes() {
                         "arw_rate_biased.toml",
                         "read",
                         &rate_biased_sim(300 + seed, pulse, 72.0, 7200.0),
-                        Some("revolution"),
+                        true,
                     ),
                     0.00033,
                 )
@@ -774,7 +758,7 @@ fn explore_rate_biased_recipe_quality() {
             "arw_rate_biased.toml",
             "read",
             &rate_biased_sim(seed, 1.0, 0.0, duration),
-            None,
+            true,
         );
         let (fit, warnings, notes) = run_recipe(&text);
         let n = fit.f64_values("N").unwrap();

@@ -1,0 +1,311 @@
+//! The shipped ARW recipes on recordings drawn at random over the conditions a lab log
+//! differs in (issue 17): start angle, rest, spin-up length and shape, pauses and rate changes
+//! mid-record, lost samples, table jitter (real motion the gyros and the encoder both see),
+//! pulse weight, delay, and the ARW itself. Per figure the error against the injected ARW is
+//! compared with the reported uncertainty; the coverage is printed per condition.
+//!
+//! `#[ignore]`d (CI runs it in release): `SAGNAC_STUDY_RUNS` sets the number of recordings
+//! per mode (default 100, two hours each).
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use sagnac_engine::config::{UnsetVars, parse_pipeline};
+use sagnac_engine::diagnostic::SourceFile;
+use sagnac_engine::exec::{NoProgress, RunOutput, execute_into};
+use sagnac_engine::plan::plan_pipeline;
+use sagnac_engine::stage::CreateCtx;
+
+/// One drawn recording.
+#[derive(Debug, Clone)]
+struct Condition {
+    rate_biased: bool,
+    seed: u64,
+    arw: f64,
+    pulse_arcsec: [f64; 3],
+    delay_s: f64,
+    gaps_per_hour: f64,
+    start_deg: f64,
+    rest_s: f64,
+    spin_up_s: f64,
+    trapezoidal: bool,
+    jitter_arcsec: f64,
+    /// A pause (s) after the first plateau.
+    pause_s: f64,
+    /// Another plateau's rate (deg/s) in the middle of the record.
+    other_rate: Option<f64>,
+}
+
+impl Condition {
+    fn draw(rng: &mut ChaCha8Rng, rate_biased: bool, seed: u64) -> Self {
+        let log_uniform = |rng: &mut ChaCha8Rng, lo: f64, hi: f64| {
+            (lo.ln() + rng.random::<f64>() * (hi / lo).ln()).exp()
+        };
+        let mut pick = |p: f64| rng.random::<f64>() < p;
+        let gaps = pick(0.5);
+        let jitter = rate_biased && pick(1.0 / 3.0);
+        let pause = rate_biased && pick(0.25);
+        let change = rate_biased && pick(0.25);
+        let trapezoidal = pick(0.5);
+        Self {
+            rate_biased,
+            seed,
+            arw: log_uniform(rng, 0.0003, 0.002),
+            pulse_arcsec: [0; 3].map(|_| rng.random_range(0.5..3.0)),
+            delay_s: rng.random_range(0.0..0.005),
+            gaps_per_hour: if gaps {
+                rng.random_range(0.0..72.0)
+            } else {
+                0.0
+            },
+            start_deg: rng.random_range(0.0..360.0),
+            rest_s: if rng.random::<f64>() < 0.2 {
+                0.0
+            } else {
+                rng.random_range(0.0..60.0)
+            },
+            spin_up_s: if rng.random::<f64>() < 0.2 {
+                0.0
+            } else {
+                rng.random_range(0.5..30.0)
+            },
+            trapezoidal,
+            jitter_arcsec: if jitter {
+                rng.random_range(0.0..2.0)
+            } else {
+                0.0
+            },
+            pause_s: if pause {
+                rng.random_range(5.0..60.0)
+            } else {
+                0.0
+            },
+            other_rate: change.then(|| rng.random_range(30.0..90.0)),
+        }
+    }
+
+    /// The simulator's parameters as an inline TOML table body.
+    fn sim_params(&self) -> String {
+        let arr = |v: [f64; 3]| format!("[{}, {}, {}]", v[0], v[1], v[2]);
+        let mut p = format!(
+            "seed = {}, duration_s = 7200.0, mode = \"{}\", accelerometers = false, \
+             arw_deg_rth = {}, pulse_weight_arcsec = {}, delay_s = {}, drop_rate_per_hour = {}, \
+             bias_instability_deg_h = [0.0, 0.0, 0.0]",
+            self.seed,
+            if self.rate_biased {
+                "rate_biased"
+            } else {
+                "dithered"
+            },
+            arr([self.arw; 3]),
+            arr(self.pulse_arcsec),
+            self.delay_s,
+            self.gaps_per_hour,
+        );
+        if self.rate_biased {
+            let mut schedule = vec![format!("{{ rate_deg_s = 60.0, duration_s = {} }}", 1800.0)];
+            if self.pause_s > 0.0 {
+                schedule.push(format!(
+                    "{{ rate_deg_s = 0.0, duration_s = {} }}",
+                    self.pause_s
+                ));
+                schedule.push("{ rate_deg_s = 60.0, duration_s = 1200.0 }".to_owned());
+            }
+            if let Some(r) = self.other_rate {
+                schedule.push(format!("{{ rate_deg_s = {r}, duration_s = 900.0 }}"));
+            }
+            schedule.push("{ rate_deg_s = 60.0, duration_s = 0.0 }".to_owned());
+            write!(
+                p,
+                ", inner_start_deg = {}, rest_s = {}, spin_up_s = {}, ramp_shape = \"{}\", \
+                 table_jitter_arcsec = {}, inner_schedule = [{}]",
+                self.start_deg,
+                if self.spin_up_s == 0.0 {
+                    0.0
+                } else {
+                    self.rest_s
+                },
+                self.spin_up_s,
+                if self.trapezoidal {
+                    "trapezoidal"
+                } else {
+                    "uniform"
+                },
+                self.jitter_arcsec,
+                schedule.join(", ")
+            )
+            .expect("a String takes any text");
+        }
+        p
+    }
+
+    /// The condition classes a figure is counted in.
+    fn classes(&self) -> Vec<String> {
+        let mut c = vec![
+            if self.rate_biased {
+                "rate-biased"
+            } else {
+                "dithered"
+            }
+            .to_owned(),
+        ];
+        c.push(
+            if self.gaps_per_hour > 0.0 {
+                "lost samples"
+            } else {
+                "no lost samples"
+            }
+            .into(),
+        );
+        let pw = self.pulse_arcsec.iter().copied().fold(0.0, f64::max);
+        c.push(
+            if pw > 2.0 {
+                "pulse > 2 arcsec"
+            } else {
+                "pulse <= 2 arcsec"
+            }
+            .into(),
+        );
+        if self.rate_biased {
+            c.push(
+                if self.jitter_arcsec > 0.0 {
+                    "table jitter"
+                } else {
+                    "no jitter"
+                }
+                .into(),
+            );
+            c.push(
+                if self.spin_up_s == 0.0 {
+                    "at speed from row 0"
+                } else {
+                    "spin-up"
+                }
+                .into(),
+            );
+            if self.pause_s > 0.0 {
+                c.push("pause".into());
+            }
+            if self.other_rate.is_some() {
+                c.push("rate change".into());
+            }
+        }
+        c
+    }
+}
+
+/// `recipe` with its `read` stage replaced by the simulator.
+fn with_simulated_source(recipe: &str, sim: &str) -> String {
+    let at = recipe.find("type = \"read\"").expect("a read stage");
+    let start = recipe[..at].rfind("[stages.").expect("its header");
+    let header_end = start + recipe[start..].find('\n').unwrap();
+    let end = at + recipe[at..].find("\n\n").unwrap() + 1;
+    format!(
+        "{}\ntype = \"simulate\"\nparams = {{ {sim} }}\n{}",
+        &recipe[..header_end],
+        &recipe[end..]
+    )
+}
+
+fn run(c: &Condition) -> RunOutput {
+    let file = if c.rate_biased {
+        "pipelines/arw_rate_biased.toml"
+    } else {
+        "pipelines/arw_dithered.toml"
+    };
+    let recipe = std::fs::read_to_string(super::common::repo().join(file)).unwrap();
+    let text = with_simulated_source(&recipe, &c.sim_params());
+    let config = parse_pipeline(&SourceFile::new(file, text), &[], UnsetVars::Error).unwrap();
+    let planned = plan_pipeline(
+        config,
+        &sagnac_stages::builtin_registry(),
+        &CreateCtx::default(),
+    )
+    .unwrap_or_else(|d| panic!("{d}"));
+    let plots = tempfile::tempdir().unwrap();
+    execute_into(&planned, &[], 65_536, Some(plots.path()), &NoProgress)
+        .unwrap_or_else(|e| panic!("{c:?}: {e}"))
+}
+
+#[derive(Default)]
+struct Tally {
+    figures: usize,
+    inside: usize,
+    unwarned_outside: usize,
+    z_sum_sq: f64,
+}
+
+#[test]
+#[ignore = "hundreds of two-hour recordings: run in release (`cargo test --release -- --ignored`)"]
+fn randomized_recordings_are_covered_by_their_uncertainty() {
+    let runs: u64 = std::env::var("SAGNAC_STUDY_RUNS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(100);
+    let mut rng = ChaCha8Rng::seed_from_u64(17);
+    let mut conditions = Vec::new();
+    for i in 0..runs {
+        conditions.push(Condition::draw(&mut rng, true, 1000 + i));
+        conditions.push(Condition::draw(&mut rng, false, 5000 + i));
+    }
+    let mut tallies: BTreeMap<String, Tally> = BTreeMap::new();
+    let mut failures = Vec::new();
+    for c in &conditions {
+        let out = run(c);
+        let fit = &out
+            .results
+            .iter()
+            .find(|(n, _)| n == "fit")
+            .expect("fit result")
+            .1;
+        let (n, err) = (
+            fit.f64_values("N").unwrap(),
+            fit.f64_values("N_err").unwrap(),
+        );
+        // The figure's own stage must say so when it cannot be trusted.
+        let warned = out.warnings.iter().any(|w| w.starts_with("fit:"));
+        for g in 0..3 {
+            let z = (n[g] - c.arw) / err[g];
+            let inside = z.abs() <= 3.0;
+            for class in c.classes().into_iter().chain(["all".to_owned()]) {
+                let t = tallies.entry(class).or_default();
+                t.figures += 1;
+                t.inside += usize::from(inside);
+                t.unwarned_outside += usize::from(!inside && !warned);
+                t.z_sum_sq += z * z;
+            }
+            if !inside {
+                failures.push(format!(
+                    "{:+.1} sigma (N {:.6} +- {:.6}, truth {:.6}, gyro {g}, warned {warned}): {c:?}",
+                    z, n[g], err[g], c.arw
+                ));
+            }
+        }
+    }
+    eprintln!("coverage of N within 3 reported sigma, per condition:");
+    for (class, t) in &tallies {
+        eprintln!(
+            "  {class:>22}: {:>4} figures, {:5.1} % inside, rms z {:.2}, {} outside without a warning",
+            t.figures,
+            100.0 * t.inside as f64 / t.figures as f64,
+            (t.z_sum_sq / t.figures as f64).sqrt(),
+            t.unwarned_outside
+        );
+    }
+    for f in &failures {
+        eprintln!("  outside: {f}");
+    }
+    let total = &tallies["all"];
+    assert!(
+        total.inside as f64 >= 0.97 * total.figures as f64,
+        "{} of {} figures inside 3 sigma",
+        total.inside,
+        total.figures
+    );
+    assert_eq!(
+        total.unwarned_outside, 0,
+        "figures off by more than 3 sigma without a warning"
+    );
+}
