@@ -204,6 +204,12 @@ const PARAMS: &[(&str, &str, &str, &str)] = &[
         "s",
         "correlation time of the table jitter",
     ),
+    (
+        "dither_scramble",
+        "bool",
+        "",
+        "the dither scrambles the gyro counters: every reading at an independent uniform fraction of a pulse (a dither of many pulses sampled at incommensurate phases, stripped in whole pulses), so the quantisation error is white, as in a dithered RLG; false = a plain counter, whose error at a steady rate follows the angle",
+    ),
     ("accelerometers", "bool", "", "write acc_x/y/z columns"),
     (
         "acc_vrw_ug_rthz",

@@ -574,6 +574,38 @@ pub fn oadev_at(phase: &[f64], ms: &[usize], tau0: f64) -> Vec<AllanPoint> {
         .collect()
 }
 
+/// Overlapping Allan deviation of a series broken into runs of phase by missing data (the
+/// gap-robust estimator of Sesia, Cantoni & Tavella, Metrologia 45 (2008) S108): a second
+/// difference is used only when all its three points lie in one run, and the variance is the
+/// sum of those squared differences over `2 m^2 tau0^2` times their number. One run gives
+/// exactly [`oadev_at`]. `n_terms` is the number of differences used (0, NaN variance, when
+/// no run is longer than `2m`).
+pub fn oadev_runs_at(runs: &[&[f64]], ms: &[usize], tau0: f64) -> Vec<AllanPoint> {
+    if let [one] = runs {
+        return oadev_at(one, ms, tau0);
+    }
+    let mut sums = vec![Neumaier::default(); ms.len()];
+    let mut terms = vec![0usize; ms.len()];
+    for run in runs {
+        for (k, s) in sums_sq_second_diff(run, ms).into_iter().enumerate() {
+            let n = n_terms(run.len(), ms[k]);
+            if n > 0 {
+                sums[k].add(s);
+                terms[k] += n;
+            }
+        }
+    }
+    ms.iter()
+        .zip(sums.iter().zip(&terms))
+        .map(|(&m, (s, &n))| {
+            // `point_from_sum` counts `N - 2m` terms of one run of N points; `n + 2m` is the
+            // run length that gives the `n` terms used here.
+            let n_phase = if n == 0 { 0 } else { n + 2 * m };
+            point_from_sum(n_phase, m, tau0, s.value())
+        })
+        .collect()
+}
+
 // ---------------------------------------------------------------------------
 // Tau grids
 
@@ -1043,6 +1075,63 @@ mod tests {
         (0..n)
             .map(|_| mean + rng.random::<f64>() - 0.5 + 0.3 * rng.random::<f64>())
             .collect()
+    }
+
+    /// The gap-robust oracle: every overlapping pair of rate windows that holds no missing
+    /// (NaN) value, O(M m).
+    fn oavar_oracle_rate_with_missing(y: &[f64], m: usize) -> (f64, usize) {
+        let (mut s, mut count) = (0.0, 0);
+        for k in 0..(y.len() + 1).saturating_sub(2 * m) {
+            if y[k..k + 2 * m].iter().any(|v| v.is_nan()) {
+                continue;
+            }
+            let d: f64 = (0..m).map(|i| y[k + m + i] - y[k + i]).sum::<f64>() / m as f64;
+            s += d * d;
+            count += 1;
+        }
+        (s / (2.0 * count as f64), count)
+    }
+
+    #[test]
+    fn runs_between_missing_values_match_the_gap_robust_oracle() {
+        let tau0 = 0.5;
+        let mut y = white(3000, 5, 40.0);
+        // One missing value, a hole of 300, a hole of 2 next to it, and one near the end.
+        for k in [17].into_iter().chain(900..1200).chain([1203, 1204, 2990]) {
+            y[k] = f64::NAN;
+        }
+        let mut runs: Vec<Vec<f64>> = Vec::new();
+        let mut start = 0;
+        for k in 0..=y.len() {
+            if k == y.len() || y[k].is_nan() {
+                if k > start {
+                    let mut x = Vec::new();
+                    phase_from_rate(&y[start..k], tau0, &mut x);
+                    runs.push(x);
+                }
+                start = k + 1;
+            }
+        }
+        let slices: Vec<&[f64]> = runs.iter().map(Vec::as_slice).collect();
+        let ms = [1, 2, 4, 7, 16, 64, 256, 600, 894, 895, 1000];
+        for (p, &m) in oadev_runs_at(&slices, &ms, tau0).iter().zip(&ms) {
+            let (want, count) = oavar_oracle_rate_with_missing(&y, m);
+            assert_eq!(p.n_terms, count, "m {m}");
+            if count == 0 {
+                assert!(p.avar.is_nan(), "m {m}");
+            } else {
+                let e = rel(p.avar, want);
+                assert!(e < 1e-12, "m {m}: {} vs {want}", p.avar);
+            }
+        }
+        // One run is the plain estimator, bit for bit.
+        let mut x = Vec::new();
+        phase_from_rate(&white(500, 6, 1.0), tau0, &mut x);
+        // (Compared as text: the points without a term hold NaN, which is not equal to itself.)
+        assert_eq!(
+            format!("{:?}", oadev_runs_at(&[&x], &ms, tau0)),
+            format!("{:?}", oadev_at(&x, &ms, tau0))
+        );
     }
 
     #[test]

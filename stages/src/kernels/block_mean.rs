@@ -10,8 +10,13 @@ use crate::kernels::rounding;
 pub struct Blocks {
     /// Rows per full block on the grid.
     pub block_len: usize,
-    /// Per output block: the row range `[start, end)` of the rows in it.
+    /// Per block that has rows: the row range `[start, end)` of the rows in it.
     pub ranges: Vec<(usize, usize)>,
+    /// The grid block (0 = the one that starts at the first row) of each range: consecutive
+    /// unless a gap emptied whole blocks, which have no range.
+    pub block: Vec<usize>,
+    /// Complete grid blocks from the first row (those with rows and the empty ones).
+    pub grid_blocks: usize,
     /// Rows after the last complete block (dropped).
     pub dropped_rows: usize,
     /// Output blocks that have fewer rows than `block_len` (rows lost inside them).
@@ -78,12 +83,15 @@ fn first_grid_error(chunks: &[&[f64]], t0: f64, fs: f64) -> GridError {
 pub fn block_layout(index: &[u64], block_len: usize) -> Blocks {
     let block_len = block_len.max(1);
     let mut ranges = Vec::new();
+    let mut block_of = Vec::new();
     let mut short_blocks = 0;
     let mut empty_blocks = 0;
     let Some(&first) = index.first() else {
         return Blocks {
             block_len,
             ranges,
+            block: block_of,
+            grid_blocks: 0,
             dropped_rows: 0,
             short_blocks,
             empty_blocks,
@@ -109,11 +117,14 @@ pub fn block_layout(index: &[u64], block_len: usize) -> Blocks {
             short_blocks += 1;
         }
         ranges.push((start, row));
+        block_of.push(block);
         expected_block = block + 1;
     }
     Blocks {
         block_len,
         ranges,
+        block: block_of,
+        grid_blocks: complete,
         dropped_rows: index.len() - row,
         short_blocks,
         empty_blocks,
@@ -297,5 +308,9 @@ mod tests {
         let b = block_layout(&index, 5);
         assert_eq!(b.empty_blocks, 1);
         assert_eq!(b.ranges.len(), 3);
+        // The grid blocks are 0..4 (samples 0..20); block 1 (samples 5..10) has no row.
+        assert_eq!(b.block, vec![0, 2, 3]);
+        assert_eq!(b.grid_blocks, 4);
+        assert_eq!(b.ranges, vec![(0, 5), (5, 8), (8, 13)]);
     }
 }

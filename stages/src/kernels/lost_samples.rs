@@ -24,9 +24,18 @@
 //!   Earth rate: 0.05 to 0.3 pulse per 5 ms row for 1 arcsec pulses) this is up to 3.5 times
 //!   below 1/6; at `f = 1/2` it is 1/4 and does not scatter at all.
 //!
-//! [`gap_step`] estimates the lost increment from the rows on both sides of the gap and
-//! averages these moments over its uncertainty (a Gaussian spread of `delta`, which for a
-//! spread of a pulse or more gives the uniform case).
+//! * If every reading is scrambled (a dithered gyro whose dither of many pulses is sampled at
+//!   phases incommensurate with it and stripped in whole pulses), reading `k` has its own
+//!   independent error `e_k` (`1 - f` with probability `f`, `-f` otherwise, `E[e^2] = 1/6`
+//!   over the fraction `f`), each row's count holds `e_k - e_{k-1}`, and the step is
+//!   `e_b - e_a`: `E[s^2] = 2 E[e^2] = 1/3`, twice the uniform case. The counts' residuals
+//!   then have the signature of a first difference of white noise: lag-1 autocorrelation
+//!   -1/2, lag 2 zero, and `E[e^2]` is minus their lag-1 autocovariance.
+//!
+//! [`gap_step`] estimates the lost increment from the rows on both sides of the gap; a steady
+//! plain counter gives the steady moments, scrambled readings their own, and otherwise the
+//! steady moments are averaged over the increment's uncertainty (a Gaussian spread of
+//! `delta`, which for a spread of a pulse or more gives the uniform case).
 //!
 //! # What the steps add to the Allan variance
 //! Steps `s_g w` in the angle are a random walk of it. Every second difference of the
@@ -52,6 +61,14 @@ pub struct StepMoments {
 pub const UNIFORM_STEP: StepMoments = StepMoments {
     mean_sq: 1.0 / 6.0,
     var_sq: 7.0 / 180.0,
+};
+
+/// The step of scrambled readings: the difference of two independent reading errors,
+/// `E[s^2] = 2/6`, and `E[s^4] = 2/15 + 6/30` with the two ends' fractions alike (a short
+/// gap), so `Var(s^2) = 1/3 - 1/9 = 2/9`.
+pub const SCRAMBLED_STEP: StepMoments = StepMoments {
+    mean_sq: 1.0 / 3.0,
+    var_sq: 2.0 / 9.0,
 };
 
 /// Rows taken on each side of a gap to estimate the lost increment: one second at 200 Hz.
@@ -142,6 +159,16 @@ pub fn gap_step(before: &[f64], after: &[f64], lost: usize) -> StepMoments {
     // Sum of the line over the lost rows 0..lost: lost times its value at their middle.
     let delta = lost_f * line((lost_f - 1.0) / 2.0);
     let residuals: Vec<f64> = points.iter().map(|&(x, y)| y - line(x)).collect();
+    // Scrambled readings first: at a slow rate (under 3/n pulse per row) their counts also lie
+    // within a pulse of the line, but take three values where a plain counter's take two.
+    let (lo, hi) = points
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| {
+            (a.min(p.1), b.max(p.1))
+        });
+    if hi - lo >= 2.0 && readings_look_scrambled(&residuals[..n], &residuals[n..]) {
+        return SCRAMBLED_STEP;
+    }
     let steady = residuals.iter().all(|r| r.abs() <= 1.0 + 3.0 / n as f64);
     if steady {
         return steady_step(delta);
@@ -151,6 +178,32 @@ pub fn gap_step(before: &[f64], after: &[f64], lost: usize) -> StepMoments {
     let var = residuals.iter().map(|r| r * r).sum::<f64>() / (k - 2.0);
     let rate_var = (var - f * (1.0 - f)).max(0.0);
     step_moments(delta, (lost_f * rate_var).sqrt())
+}
+
+/// Whether the residual counts on the two sides of a gap have the signature of a first
+/// difference of white reading errors (scrambled readings): lag-1 autocorrelation within
+/// 4 standard errors (`1/sqrt(k)` for `k` pairs) of -1/2 and lag 2 within 4 of 0. A plain
+/// counter's deterministic pattern, a rate that swings, or a smooth rate change, does not.
+fn readings_look_scrambled(before: &[f64], after: &[f64]) -> bool {
+    let lag = |l: usize| -> (f64, usize) {
+        let mut sum = 0.0;
+        let mut count = 0;
+        for side in [before, after] {
+            for w in side.windows(l + 1) {
+                sum += w[0] * w[l];
+                count += 1;
+            }
+        }
+        (sum / count.max(1) as f64, count)
+    };
+    let (c0, k) = lag(0);
+    let (c1, _) = lag(1);
+    let (c2, _) = lag(2);
+    if k < 2 * MIN_WINDOW_ROWS || c0 <= 0.0 {
+        return false;
+    }
+    let limit = 4.0 / (k as f64).sqrt();
+    (c1 / c0 + 0.5).abs() <= limit && (c2 / c0).abs() <= limit
 }
 
 /// The fit with a known white-rate part `part` (`A_-1` units) removed from `A_-1`, and the
@@ -294,8 +347,52 @@ mod tests {
         let after: Vec<f64> = (1..201).map(noisy).collect();
         let got = gap_step(&before, &after, 1);
         assert!((got.mean_sq - 1.0 / 6.0).abs() < 1e-9, "{got:?}");
+        // Scrambled readings (a dithered gyro at rest, 0.05 pulse per row): each reading has
+        // its own uniform offset, so the step is the difference of two reading errors.
+        let mut rng = ChaCha8Rng::seed_from_u64(8);
+        let mut reading = |k: i64| (0.05 * k as f64 + rng.random::<f64>()).floor();
+        let readings: Vec<f64> = (-201..202).map(&mut reading).collect();
+        let counts: Vec<f64> = readings.windows(2).map(|w| w[1] - w[0]).collect();
+        // Row k holds reading k minus reading k-1; row 0 is lost.
+        let (before, after) = (&counts[..200], &counts[201..401]);
+        assert_eq!(gap_step(before, after, 1), SCRAMBLED_STEP);
+        // The plain counter at the same rate is steady, not scrambled.
+        let plain =
+            |k: i64| (0.05 * (k + 1) as f64 + 0.3).floor() - (0.05 * k as f64 + 0.3).floor();
+        let before: Vec<f64> = (-200..0).map(plain).collect();
+        let after: Vec<f64> = (1..201).map(plain).collect();
+        assert_ne!(gap_step(&before, &after, 1), SCRAMBLED_STEP);
         // Too few neighbours: uniform.
         assert_eq!(gap_step(&[1.0; 3], &[1.0; 300], 1), UNIFORM_STEP);
+    }
+
+    /// Scrambled readings are recognised at slow and fast rates in at least 99 % of gaps (the
+    /// signature test is 4 sigma wide on each of two lags), a plain counter at any steady rate
+    /// never.
+    #[test]
+    fn scrambled_readings_are_told_from_a_plain_counter() {
+        for rate in [0.002, 0.01, 0.023, 0.05, 0.1, 0.3, 0.6, 3.7] {
+            let mut hits = 0;
+            for seed in 0..200u64 {
+                let mut rng = ChaCha8Rng::seed_from_u64(seed);
+                let mut reading = |k: i64| (rate * k as f64 + rng.random::<f64>()).floor();
+                let readings: Vec<f64> = (-201..202).map(&mut reading).collect();
+                let counts: Vec<f64> = readings.windows(2).map(|w| w[1] - w[0]).collect();
+                let (before, after) = (&counts[..200], &counts[201..401]);
+                hits += usize::from(gap_step(before, after, 1) == SCRAMBLED_STEP);
+            }
+            assert!(hits >= 198, "rate {rate}: {hits}/200 recognised");
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        for _ in 0..2000 {
+            let rate = 5.0 * rng.random::<f64>();
+            let phi0: f64 = rng.random();
+            let plain =
+                |k: i64| (phi0 + rate * (k + 1) as f64).floor() - (phi0 + rate * k as f64).floor();
+            let before: Vec<f64> = (-200..0).map(plain).collect();
+            let after: Vec<f64> = (1..201).map(plain).collect();
+            assert_ne!(gap_step(&before, &after, 1), SCRAMBLED_STEP, "rate {rate}");
+        }
     }
 
     fn fit_with(a1: f64, var1: f64, active: bool) -> AllanFit {

@@ -1,5 +1,5 @@
-//! Validity scans of a whole column: the first non-finite value, the first row where time
-//! does not increase.
+//! Validity scans of a whole column: the first non-finite value, the runs between NaN
+//! (missing) values, the first row where time does not increase.
 //!
 //! Stages check every input column before they trust it, and a row-by-row search with an
 //! early exit keeps those loops scalar. Here each stretch is first tested with a branch-free
@@ -24,6 +24,32 @@ pub fn first_non_finite(v: &[f64]) -> Option<usize> {
         base += part.len();
     }
     None
+}
+
+/// The ranges of consecutive non-NaN values, in order (empty ranges left out).
+#[must_use]
+pub fn finite_runs(v: &[f64]) -> Vec<std::ops::Range<usize>> {
+    let mut runs = Vec::new();
+    let mut base = 0;
+    let mut start = 0;
+    for part in v.chunks(STRETCH) {
+        // Most stretches hold no NaN: one vectorised fold, then nothing to do.
+        if part.iter().fold(false, |any, x| any | x.is_nan()) {
+            for (i, x) in part.iter().enumerate() {
+                if x.is_nan() {
+                    if base + i > start {
+                        runs.push(start..base + i);
+                    }
+                    start = base + i + 1;
+                }
+            }
+        }
+        base += part.len();
+    }
+    if v.len() > start {
+        runs.push(start..v.len());
+    }
+    runs
 }
 
 /// The first index `k >= 1` where `v[k]` is not greater than `v[k - 1]` (NaN included).
@@ -52,6 +78,40 @@ mod tests {
     use rand_chacha::ChaCha8Rng;
 
     use super::*;
+
+    #[test]
+    fn finite_runs_are_those_of_a_plain_walk() {
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        for n in [0, 1, 2, STRETCH, STRETCH + 3, 3 * STRETCH + 5] {
+            for p_nan in [0.0, 0.001, 0.3, 1.0] {
+                let v: Vec<f64> = (0..n)
+                    .map(|_| {
+                        if rng.random::<f64>() < p_nan {
+                            f64::NAN
+                        } else {
+                            rng.random::<f64>()
+                        }
+                    })
+                    .collect();
+                let mut want = Vec::new();
+                let mut open: Option<usize> = None;
+                for (i, x) in v.iter().enumerate() {
+                    match (x.is_nan(), open) {
+                        (false, None) => open = Some(i),
+                        (true, Some(s)) => {
+                            want.push(s..i);
+                            open = None;
+                        }
+                        _ => {}
+                    }
+                }
+                if let Some(s) = open {
+                    want.push(s..n);
+                }
+                assert_eq!(finite_runs(&v), want, "n {n} p {p_nan}");
+            }
+        }
+    }
 
     #[test]
     fn the_first_non_finite_value_is_that_of_a_plain_search() {

@@ -17,9 +17,9 @@ use serde::Deserialize;
 
 use crate::columns::{numeric_columns, unit_in};
 use crate::kernels::allan::{
-    TauGrid, averaging_factors, confidence_interval, edf_greenhall, oadev_at, phase_from_rate,
+    TauGrid, averaging_factors, confidence_interval, edf_greenhall, oadev_runs_at, phase_from_rate,
 };
-use crate::kernels::scan::first_non_finite;
+use crate::kernels::scan::finite_runs;
 use crate::noise::allan_fit::QUANTUM_KEY_PREFIX;
 use crate::units::{Kind, Unit};
 
@@ -307,28 +307,57 @@ impl Stage for Allan {
             .par_iter()
             .map(|c| {
                 let values = input.f64_column(c)?;
-                if let Some(row) = first_non_finite(&values) {
+                if let Some(row) = values.iter().position(|v| v.is_infinite()) {
                     return Err(StageError::data(format!(
-                        "column `{c}` has a non-finite value at row {row}"
+                        "column `{c}` has an infinite value at row {row}"
                     )));
                 }
-                let phase = if phase_data {
-                    let x0 = values.first().copied().unwrap_or(0.0);
-                    values.iter().map(|v| v - x0).collect()
-                } else {
-                    let mut p = Vec::with_capacity(values.len() + 1);
-                    phase_from_rate(&values, tau0, &mut p);
-                    p
-                };
+                // NaN marks a missing value (`average` writes it for a block a gap emptied):
+                // each run between them is a series of its own, and a second difference is
+                // used only inside one run (the gap-robust estimator).
+                let runs = finite_runs(&values);
+                if runs.is_empty() {
+                    return Err(StageError::data(format!(
+                        "column `{c}` has no value (every row is NaN, missing)"
+                    )));
+                }
+                let missing = values.len() - runs.iter().map(ExactSizeIterator::len).sum::<usize>();
+                let phases: Vec<Vec<f64>> = runs
+                    .iter()
+                    .map(|r| {
+                        let v = &values[r.clone()];
+                        if phase_data {
+                            v.iter().map(|x| x - v[0]).collect()
+                        } else {
+                            let mut p = Vec::with_capacity(v.len() + 1);
+                            phase_from_rate(v, tau0, &mut p);
+                            p
+                        }
+                    })
+                    .collect();
+                let longest = phases.iter().map(Vec::len).max().unwrap_or(0);
+                if missing > 0 {
+                    ctx.warn(format!(
+                        "column `{c}`: {missing} of {} rows are missing (NaN), leaving {} runs of at most {longest} points; only the differences inside one run are used, and the taus reach to what the longest run allows",
+                        values.len(),
+                        runs.len()
+                    ));
+                }
                 let ms = self
-                    .factors(phase.len(), tau0)
+                    .factors(longest, tau0)
                     .map_err(|e| StageError::data(format!("column `{c}`: {e}")))?;
-                let points = oadev_at(&phase, &ms, tau0);
+                let slices: Vec<&[f64]> = phases.iter().map(Vec::as_slice).collect();
+                let points = oadev_runs_at(&slices, &ms, tau0);
                 Ok(points
                     .into_iter()
                     .map(|p| {
-                        let edf =
-                            edf_greenhall(self.params.alpha, 2, p.m, phase.len(), true, false);
+                        // Runs are independent stretches of data: their degrees of
+                        // freedom add.
+                        let edf: f64 = phases
+                            .iter()
+                            .filter(|x| x.len() > 2 * p.m)
+                            .map(|x| edf_greenhall(self.params.alpha, 2, p.m, x.len(), true, false))
+                            .sum();
                         let (lo, hi) = confidence_interval(p.adev, edf, self.params.ci);
                         (c.clone(), p, lo, hi)
                     })
@@ -374,6 +403,7 @@ mod tests {
     use sagnac_engine::stage::CtxSinks;
 
     use super::*;
+    use crate::kernels::allan::oadev_at;
 
     fn conformance() -> Option<PathBuf> {
         let dir = PathBuf::from(concat!(
@@ -496,9 +526,65 @@ mod tests {
         let ctx = ExecCtx::new("adev", 1024, vec![None], &[], &sinks);
         let err = stage.run(&[table], &ctx).unwrap_err().to_string();
         assert!(
-            err.contains("column `h` has a non-finite value at row 4321"),
+            err.contains("column `h` has an infinite value at row 4321"),
             "{err}"
         );
+    }
+
+    /// NaN rows are missing values: the deviation is the gap-robust one over the runs
+    /// between them, the taus reach as far as the longest run allows, the degrees of freedom
+    /// of the runs add up (so the interval is wider than with the rows present), and a warning
+    /// says how much is missing.
+    #[test]
+    fn nan_rows_are_missing_and_the_runs_between_them_are_used() {
+        let schema = Arc::new(Schema::new_with_metadata(
+            vec![field("g", DataType::Float64, Some("deg/h"))],
+            HashMap::from([(SAMPLE_RATE_KEY.to_owned(), "1".to_owned())]),
+        ));
+        let full: Vec<f64> = (0..6000)
+            .map(|k| (f64::from(k) * 0.7).sin() + (f64::from(k) * 0.013).cos())
+            .collect();
+        let mut holed = full.clone();
+        for v in &mut holed[1500..2500] {
+            *v = f64::NAN;
+        }
+        let run = |values: Vec<f64>| {
+            let table = Table::from_columns(schema.clone(), &[f64_array(values)], 1000).unwrap();
+            let params =
+                sagnac_engine::StageParams::from_table("columns = [\"g\"]".parse().unwrap());
+            let stage = factory().create(&params, &CreateCtx::default()).unwrap();
+            stage.plan(std::slice::from_ref(&schema)).unwrap();
+            let sinks = CtxSinks::default();
+            let ctx = ExecCtx::new("adev", 1024, vec![None], &[], &sinks);
+            let out = stage.run(&[table], &ctx).unwrap().remove(0);
+            (out, sinks.warnings())
+        };
+        let (out, warnings) = run(holed.clone());
+        assert_eq!(
+            warnings,
+            vec![
+                "adev: column `g`: 1000 of 6000 rows are missing (NaN), leaving 2 runs of at most 3501 points; only the differences inside one run are used, and the taus reach to what the longest run allows"
+            ]
+        );
+        let mut a = Vec::new();
+        let mut b = Vec::new();
+        phase_from_rate(&holed[..1500], 1.0, &mut a);
+        phase_from_rate(&holed[2500..], 1.0, &mut b);
+        let ms = averaging_factors(&TauGrid::Octave, b.len(), 1.0).unwrap();
+        let want = oadev_runs_at(&[&a, &b], &ms, 1.0);
+        let adev = out.f64_values("adev").unwrap();
+        assert_eq!(adev.len(), want.len());
+        for (k, w) in want.iter().enumerate() {
+            assert_eq!(adev[k], w.adev, "m {}", w.m);
+        }
+        let (all, none) = run(full);
+        assert!(none.is_empty(), "{none:?}");
+        let width = |t: &Table, k: usize| {
+            t.f64_values("adev_hi").unwrap()[k] / t.f64_values("adev_lo").unwrap()[k]
+        };
+        for (k, w) in want.iter().enumerate() {
+            assert!(width(&out, k) > width(&all, k), "m {}", w.m);
+        }
     }
 
     #[test]

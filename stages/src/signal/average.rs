@@ -14,7 +14,9 @@ use sagnac_engine::{
 use serde::Deserialize;
 
 use crate::columns::numeric_columns;
-use crate::kernels::block_mean::{GridError, block_layout, block_means_chunked, grid_index};
+use crate::kernels::block_mean::{
+    Blocks, GridError, block_layout, block_means_chunked, grid_index,
+};
 
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -43,7 +45,7 @@ pub fn factory() -> TypedFactory<AverageParams> {
         optional_inputs: 0,
         outputs: vec![PortDoc::new(
             "main",
-            "`time` (end of each block) and the block means as Float64, same units; sample rate 1/period",
+            "`time` (end of each block) and the block means as Float64, same units; sample rate 1/period. A block that a gap left without any row is a row with NaN means (missing), with a warning naming the times",
         )],
         example: "[stages.avg]\ntype = \"average\"\ninputs = [\"rate\"]\nparams = { period_s = 1.0, columns = [\"gyro_x\", \"gyro_y\", \"gyro_z\"] }\n".into(),
     };
@@ -181,12 +183,6 @@ impl Stage for Average {
                 self.params.period_s
             )));
         }
-        if blocks.empty_blocks > 0 {
-            return Err(StageError::data(format!(
-                "{} blocks of {} s have no sample at all (a gap longer than the period); the averaged series would not be regular",
-                blocks.empty_blocks, self.params.period_s
-            )));
-        }
         if blocks.dropped_rows > 0 {
             ctx.warn(format!(
                 "dropped {} rows after the last complete {} s block",
@@ -199,10 +195,20 @@ impl Stage for Average {
                 blocks.short_blocks
             ));
         }
-        let n_blocks = blocks.ranges.len();
-        let block_time: Vec<f64> = (0..n_blocks)
-            .map(|k| t0 + ((k + 1) * l.block_len - 1) as f64 / l.fs)
-            .collect();
+        // A gap longer than the period empties whole blocks. They stay in the output, so its
+        // rows remain a regular series, with NaN means: `allan` then uses only the
+        // differences clear of them (the gap-robust estimator), and no value is invented.
+        let n_blocks = blocks.grid_blocks;
+        let block_end = |k: usize| t0 + ((k + 1) * l.block_len - 1) as f64 / l.fs;
+        if blocks.empty_blocks > 0 {
+            ctx.warn(empty_blocks_warning(
+                &blocks,
+                self.params.period_s,
+                t0,
+                l.fs,
+            ));
+        }
+        let block_time: Vec<f64> = (0..n_blocks).map(block_end).collect();
         let mut columns: Vec<ArrayRef> = vec![f64_array(block_time)];
         let means: Vec<Result<ArrayRef, StageError>> = l
             .columns
@@ -210,8 +216,15 @@ impl Stage for Average {
             .map(|c| {
                 let chunks = input.f64_chunks(c)?;
                 let slices: Vec<&[f64]> = chunks.iter().map(|a| a.values().as_ref()).collect();
-                let mut out = Vec::new();
-                block_means_chunked(&slices, &blocks, &mut out);
+                let mut means = Vec::new();
+                block_means_chunked(&slices, &blocks, &mut means);
+                if means.len() == n_blocks {
+                    return Ok(f64_array(means));
+                }
+                let mut out = vec![f64::NAN; n_blocks];
+                for (&k, m) in blocks.block.iter().zip(means) {
+                    out[k] = m;
+                }
                 Ok(f64_array(out))
             })
             .collect();
@@ -224,6 +237,41 @@ impl Stage for Average {
             ctx.batch_rows,
         )?])
     }
+}
+
+/// How many blocks are empty and where: the first few runs of them with their times.
+fn empty_blocks_warning(blocks: &Blocks, period: f64, t0: f64, fs: f64) -> String {
+    const SHOWN: usize = 5;
+    let len = blocks.block_len;
+    let first = |k: usize| t0 + (k * len) as f64 / fs;
+    let last = |k: usize| t0 + ((k + 1) * len - 1) as f64 / fs;
+    let mut runs = Vec::new();
+    let mut expected = 0;
+    for &k in blocks
+        .block
+        .iter()
+        .chain(std::iter::once(&blocks.grid_blocks))
+    {
+        if k > expected {
+            runs.push((expected, k));
+        }
+        expected = k + 1;
+    }
+    let listed: Vec<String> = runs
+        .iter()
+        .take(SHOWN)
+        .map(|&(a, b)| format!("{:.3}-{:.3} s ({} blocks)", first(a), last(b - 1), b - a))
+        .collect();
+    let more = if runs.len() > SHOWN {
+        format!(", and {} more", runs.len() - SHOWN)
+    } else {
+        String::new()
+    };
+    format!(
+        "{} blocks of {period} s have no sample at all (gaps longer than the period): they are kept as missing (NaN), at {}{more}",
+        blocks.empty_blocks,
+        listed.join(", ")
+    )
 }
 
 #[cfg(test)]
@@ -299,6 +347,36 @@ mod tests {
                 ]
             );
         }
+    }
+
+    /// A gap of 2.5 s at 10 Hz with 1-s blocks: the two blocks it empties are NaN rows, the
+    /// block on either side uses the rows present, the time column stays regular, and the
+    /// warning names the empty stretch.
+    #[test]
+    fn blocks_a_gap_empties_are_missing_rows_named_in_the_warning() {
+        let fs = 10.0;
+        let samples: Vec<u32> = (0..60).filter(|&i| !(18..43).contains(&i)).collect();
+        let time: Vec<f64> = samples.iter().map(|&i| f64::from(i) / fs).collect();
+        let g: Vec<f64> = samples.iter().map(|&i| f64::from(i)).collect();
+        let (out, warnings) =
+            run_stage(&factory(), "period_s = 1.0", &[table(&time, &g, fs, 7)]).unwrap();
+        let means = column(&out[0], "g");
+        assert_eq!(means.len(), 6);
+        assert_eq!(means[0], 4.5);
+        assert_eq!(means[1], 13.5); // samples 10..18
+        assert!(means[2].is_nan() && means[3].is_nan());
+        assert_eq!(means[4], 46.0); // samples 43..50
+        assert_eq!(means[5], 54.5);
+        let times = column(&out[0], "time");
+        for (k, t) in times.iter().enumerate() {
+            assert!((t - (k as f64 + 0.9)).abs() < 1e-12, "{times:?}");
+        }
+        assert!(
+            warnings.iter().any(|w| w.contains(
+                "2 blocks of 1 s have no sample at all (gaps longer than the period): they are kept as missing (NaN), at 2.000-3.900 s (2 blocks)"
+            )),
+            "{warnings:?}"
+        );
     }
 
     #[test]

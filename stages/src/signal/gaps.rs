@@ -30,6 +30,8 @@ pub struct GapsParams {
     pub columns: Vec<String>,
     #[serde(default = "default_list")]
     pub list: usize,
+    #[serde(default)]
+    pub block_s: Option<f64>,
 }
 
 fn default_time() -> String {
@@ -52,6 +54,13 @@ pub fn factory() -> TypedFactory<GapsParams> {
                 "counter columns for the `steps` output: pulse counts (unit `pulse`), or rates that `scale` converted from pulses (it records their pulse weight); the lost increment of each gap is read from the 200 rows on either side",
             ),
             ParamDoc::optional("list", "integer", "5", "how many gaps the warning lists with their times"),
+            ParamDoc::optional(
+                "block_s",
+                "float",
+                "none",
+                "the period of the `average` between this stage and the Allan variance: a gap that empties a whole block of it (on the block grid from the first row, as `average` lays it) leaves a missing block, which the gap-robust Allan variance never differences across, so its step is left out of `steps` (it is still counted and listed); a whole number of samples",
+            )
+            .unit("s"),
         ],
         inputs: vec![PortDoc::new("in", "a table with a time column and the sample rate (schema metadata `sample_rate_hz`)")],
         optional_inputs: 0,
@@ -62,7 +71,7 @@ pub fn factory() -> TypedFactory<GapsParams> {
             ),
             PortDoc::new(
                 "steps",
-                "per counter column `channel, gaps, duration_s, step_var_sum, step_var_sum_std, step_var_mean`: the expected sum over the gaps of the squared quantisation step s (pulse^2; 1/6 per gap for independent uniform counter fractions, f (1 - f) for a steady rate advancing f pulse per row beyond whole pulses), the standard deviation of the realised sum about it, and the mean per gap. Empty without `columns`",
+                "per counter column `channel, gaps, duration_s, step_var_sum, step_var_sum_std, step_var_mean` over the gaps whose step reaches the Allan variance (all, or with `block_s` those that empty no block): the expected sum over the gaps of the squared quantisation step s (pulse^2; 1/6 per gap for independent uniform counter fractions, f (1 - f) for a steady rate advancing f pulse per row beyond whole pulses), the standard deviation of the realised sum about it, and the mean per gap. Empty without `columns`",
             ),
         ],
         example: "[stages.gaps]\ntype = \"gaps\"\ninputs = [\"read\"]\nparams = { columns = [\"gyro_x\", \"gyro_y\", \"gyro_z\"] }\n".into(),
@@ -78,6 +87,15 @@ pub fn factory() -> TypedFactory<GapsParams> {
                 ParamError::new(format!("columns[{i}]"), format!("`{c}` is listed twice"))
             })
             .collect();
+        let mut errors = errors;
+        if let Some(b) = p.block_s
+            && !(b.is_finite() && b > 0.0)
+        {
+            errors.push(ParamError::new(
+                "block_s",
+                "must be a positive number of seconds",
+            ));
+        }
         if !errors.is_empty() {
             return Err(errors);
         }
@@ -116,7 +134,19 @@ pub fn steps_schema() -> SchemaRef {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 struct Gap {
     row_before: usize,
+    /// The grid index (samples from the first row) of the row before the gap.
+    index_before: u64,
     lost: u64,
+}
+
+impl Gap {
+    /// Whether the gap's lost samples cover a whole block of `len` samples on the block grid
+    /// that starts at the first row.
+    fn empties_a_block(&self, len: u64) -> bool {
+        let first_lost = self.index_before + 1;
+        let first_block_start = first_lost.div_ceil(len) * len;
+        first_block_start + len <= first_lost + self.lost
+    }
 }
 
 /// The gaps of a time column on the `fs` sample grid started by its first row, and the grid
@@ -139,6 +169,7 @@ fn gaps_of(chunks: &[&[f64]], t0: f64, fs: f64) -> Result<(Vec<Gap>, u64), GridE
             if k - p > 1.0 {
                 gaps.push(Gap {
                     row_before: row - 1,
+                    index_before: p as u64,
                     lost: (k - p - 1.0) as u64,
                 });
             }
@@ -150,7 +181,7 @@ fn gaps_of(chunks: &[&[f64]], t0: f64, fs: f64) -> Result<(Vec<Gap>, u64), GridE
 
 impl Gaps {
     /// The sample rate and, per counter column, the factor from its values to pulses per row.
-    fn check(&self, schema: &Schema) -> Result<(f64, Vec<f64>), PlanError> {
+    fn check(&self, schema: &Schema) -> Result<(f64, Vec<f64>, Option<u64>), PlanError> {
         let mut errors = Vec::new();
         if let Err(e) = require_column(
             schema,
@@ -182,8 +213,23 @@ impl Gaps {
                 }
             }
         }
+        let mut block_len = None;
+        if let (Some(b), Some(fs)) = (self.params.block_s, fs) {
+            let samples = b * fs;
+            let len = samples.round();
+            if len < 1.0 || (samples - len).abs() > 1e-6 * samples.max(1.0) {
+                errors.push(
+                    PlanError::invalid(format!(
+                        "{b} s at {fs} Hz is {samples} samples; the block must be a whole number of samples"
+                    ))
+                    .at_param(Some("block_s")),
+                );
+            } else {
+                block_len = Some(len as u64);
+            }
+        }
         PlanError::collect(errors)?;
-        Ok((fs.expect("checked"), factors))
+        Ok((fs.expect("checked"), factors, block_len))
     }
 
     /// The factor from a column's values to pulses per row.
@@ -230,7 +276,7 @@ impl Stage for Gaps {
 
     fn run(&self, inputs: &[Table], ctx: &ExecCtx) -> Result<Vec<Table>, StageError> {
         let input = &inputs[0];
-        let (fs, factors) = self
+        let (fs, factors, block_len) = self
             .check(input.schema())
             .map_err(|e| StageError::Internal(e.to_string()))?;
         let time_chunks = input.f64_chunks(&self.params.time)?;
@@ -280,6 +326,12 @@ impl Stage for Gaps {
             ctx.batch_rows,
         )?;
 
+        // The gaps whose step reaches the Allan variance.
+        let counted: Vec<Gap> = gaps
+            .iter()
+            .copied()
+            .filter(|g| block_len.is_none_or(|len| !g.empties_a_block(len)))
+            .collect();
         let steps: Vec<Result<(f64, f64), StageError>> = self
             .params
             .columns
@@ -288,7 +340,7 @@ impl Stage for Gaps {
             .map(|(c, &k)| {
                 // Only the rows around each gap are read (and converted to pulses).
                 let (mut sum, mut var) = (0.0, 0.0);
-                for g in &gaps {
+                for g in &counted {
                     let r = g.row_before;
                     let lo = (r + 1).saturating_sub(WINDOW_ROWS);
                     let hi = (r + 1 + WINDOW_ROWS).min(rows);
@@ -307,7 +359,7 @@ impl Stage for Gaps {
         for s in steps {
             sums.push(s?);
         }
-        let n_gaps = gaps.len() as u64;
+        let n_gaps = counted.len() as u64;
         let cols: Vec<ArrayRef> = vec![
             Arc::new(StringArray::from_iter_values(
                 self.params.columns.iter().map(String::as_str),
@@ -451,6 +503,59 @@ mod tests {
         assert!(mean < 0.5 * UNIFORM_STEP.mean_sq);
         let sum = steps.f64_values("step_var_sum").unwrap()[0];
         assert!((sum - 19.0 * mean).abs() < 1e-9);
+    }
+
+    /// With `block_s`, a gap that covers a whole block of the block grid from the first row is
+    /// counted and listed but left out of the steps; one that only shortens blocks stays in,
+    /// wherever it falls.
+    #[test]
+    fn gaps_that_empty_a_block_leave_the_steps() {
+        // 200 rows per 1-s block, block k = grid samples 200k..200k+199 (row k at sample k).
+        // Lost: 1 row; 250 rows within blocks 4 and 5 (samples 850..1100, no whole block);
+        // 200 rows exactly block 8 (1600..1800); 399 rows 2001..2400 (block 11 whole);
+        // 199 rows 2601..2800 (no whole block).
+        let lost: Vec<usize> = [300]
+            .into_iter()
+            .chain(850..1100)
+            .chain(1600..1800)
+            .chain(2001..2400)
+            .chain(2601..2800)
+            .collect();
+        let t = counter(4000, 0.05, &lost);
+        let (all, warnings) = run_stage(
+            &factory(),
+            "columns = [\"gyro_x\"]",
+            std::slice::from_ref(&t),
+        )
+        .unwrap();
+        let (blocked, same) = run_stage(
+            &factory(),
+            "columns = [\"gyro_x\"]\nblock_s = 1.0",
+            std::slice::from_ref(&t),
+        )
+        .unwrap();
+        assert_eq!(warnings, same, "the gaps are listed alike");
+        let gaps = |t: &Table| {
+            t.column("gaps")
+                .unwrap()
+                .as_any()
+                .downcast_ref::<UInt64Array>()
+                .unwrap()
+                .value(0)
+        };
+        assert_eq!(gaps(&all[0]), 5);
+        assert_eq!(gaps(&blocked[0]), 5);
+        assert_eq!(gaps(&all[1]), 5);
+        assert_eq!(gaps(&blocked[1]), 3);
+        let oracle =
+            |first: u64, n: u64| (first..first + n).any(|s| s % 200 == 0 && s + 200 <= first + n);
+        let kept = [(300, 1), (850, 250), (1600, 200), (2001, 399), (2601, 199)]
+            .iter()
+            .filter(|&&(f, n)| !oracle(f, n))
+            .count();
+        assert_eq!(kept, 3);
+        let err = run_stage(&factory(), "block_s = 0.0025", &[t]).unwrap_err();
+        assert!(err.contains("whole number of samples"), "{err}");
     }
 
     /// A rate that `scale` made of pulses is turned back into pulses per row with the

@@ -209,6 +209,12 @@ pub struct SimParams {
     pub table_jitter_arcsec: f64,
     /// Correlation time of the table jitter, s. Default 0.02.
     pub table_jitter_tau_s: f64,
+    /// The dither's scrambling of the gyro counters: each reading is taken at an independent,
+    /// uniformly distributed fraction of a pulse (a mechanical dither of many pulses, sampled
+    /// at phases incommensurate with it and stripped in whole pulses), so the quantisation
+    /// error is independent from row to row, as in a dithered RLG. Default false: a plain
+    /// counter, whose error at a steady rate follows the angle deterministically.
+    pub dither_scramble: bool,
     /// Write accelerometer columns. Default true.
     pub accelerometers: bool,
     /// Velocity random walk per accelerometer, micro-g/sqrt(Hz). Default 5.
@@ -265,6 +271,7 @@ impl Default for SimParams {
             encoder_noise_deg: 0.0,
             table_jitter_arcsec: 0.0,
             table_jitter_tau_s: 0.02,
+            dither_scramble: false,
             accelerometers: true,
             acc_vrw_ug_rthz: 5.0,
             acc_quantum_m_s: 1e-5,
@@ -320,6 +327,9 @@ pub struct Truth {
     /// Table jitter correlation time, s.
     #[serde(default)]
     pub table_jitter_tau_s: f64,
+    /// Whether the gyro counters' readings are scrambled by the dither.
+    #[serde(default)]
+    pub dither_scramble: bool,
     /// Inner-axis first-ramp duration as given (`None` = from the acceleration); the ramp
     /// actually built is in `inner_profile`.
     #[serde(default)]
@@ -819,7 +829,12 @@ pub fn simulate(params: &SimParams) -> Result<Recording, SimError> {
     rayon::join(
         || {
             gyro.par_iter_mut().enumerate().for_each(|(i, v)| {
-                quantise_gyro(v, counter_phase[i]);
+                if p.dither_scramble {
+                    let mut rng = stream(seed, purpose::DITHER, i as u64);
+                    quantise_gyro_dithered(v, counter_phase[i], &mut rng);
+                } else {
+                    quantise_gyro(v, counter_phase[i]);
+                }
             });
         },
         || {
@@ -933,6 +948,7 @@ pub fn simulate(params: &SimParams) -> Result<Recording, SimError> {
         encoder_noise_deg: p.encoder_noise_deg,
         table_jitter_arcsec: p.table_jitter_arcsec,
         table_jitter_tau_s: p.table_jitter_tau_s,
+        dither_scramble: p.dither_scramble,
         spin_up_s: p.spin_up_s,
         ramp_shape: p.ramp_shape,
         inner_profile: ctx.inner.truth(fs, run_s),
@@ -1005,6 +1021,23 @@ fn quantise_gyro(v: &mut [i64], phase: f64) {
     let mut q = Quantiser::new(phase);
     for slot in v.iter_mut() {
         *slot = q.step(f64::from_bits(*slot as u64));
+    }
+}
+
+/// [`quantise_gyro`] with every reading, the latch at `t = 0` included, taken at an
+/// independent uniform offset `u` of a pulse: reading `floor(angle + u)`, which is unbiased for
+/// the angle, with an error independent from reading to reading. The row's count is the
+/// difference of consecutive readings.
+fn quantise_gyro_dithered(v: &mut [i64], phase: f64, rng: &mut rand_chacha::ChaCha8Rng) {
+    let mut q = Quantiser::new(phase);
+    let mut whole = 0i64;
+    let read = |whole: i64, frac: f64, u: f64| whole + kernel::fast_floor(frac + u) as i64;
+    let mut previous = read(0, phase, rng.random::<f64>());
+    for slot in v.iter_mut() {
+        whole += q.step(f64::from_bits(*slot as u64));
+        let reading = read(whole, q.fraction(), rng.random::<f64>());
+        *slot = reading - previous;
+        previous = reading;
     }
 }
 

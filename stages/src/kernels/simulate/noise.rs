@@ -25,6 +25,8 @@ pub(crate) mod purpose {
     pub const DROPS: u64 = 6;
     /// Turntable angle jitter (one sequential stream).
     pub const TABLE_JITTER: u64 = 7;
+    /// The dither's offset of each counter reading (per gyro).
+    pub const DITHER: u64 = 8;
 }
 
 pub(crate) fn stream(seed: u64, purpose: u64, index: u64) -> ChaCha8Rng {
@@ -49,6 +51,12 @@ pub(crate) struct Quantiser {
 }
 
 impl Quantiser {
+    /// The fraction of a pulse carried, in `[0, 1)`.
+    #[inline]
+    pub fn fraction(self) -> f64 {
+        self.frac
+    }
+
     /// `phase` in `[0, 1)` quanta.
     pub fn new(phase: f64) -> Self {
         Self { frac: phase }
