@@ -1,11 +1,15 @@
 //! The shipped ARW recipes on recordings drawn at random over the conditions a lab log
 //! differs in (issue 17): start angle, rest, spin-up length and shape, pauses and rate changes
 //! mid-record, lost samples, table jitter (real motion the gyros and the encoder both see),
-//! pulse weight, delay, and the ARW itself. Per figure the error against the injected ARW is
-//! compared with the reported uncertainty; the coverage is printed per condition.
+//! pulse weight, delay, and the ARW itself (dithered 0.0007-0.003, rate-biased 0.0002-0.001
+//! deg/sqrt(h)). Dithered records have their counters scrambled by the dither
+//! (`dither_scramble`), as a dithered RLG's are. Per figure the error against the injected ARW
+//! is compared with the reported uncertainty; the coverage (3 and 1 sigma) is printed per
+//! condition.
 //!
-//! `#[ignore]`d (CI runs it in release): `SAGNAC_STUDY_RUNS` sets the number of recordings
-//! per mode (default 100, two hours each).
+//! `#[ignore]`d (CI runs it in release, about 80 s): `SAGNAC_STUDY_RUNS` sets the number of
+//! recordings per mode (default 100, two hours each); `SAGNAC_STUDY_ONLY=SEED` runs the one
+//! recording drawn with that seed and prints its warnings, notes and fit.
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -245,6 +249,7 @@ struct Tally {
     inside: usize,
     inside1: usize,
     unwarned_outside: usize,
+    unwarned_beyond4: usize,
     z_sum_sq: f64,
 }
 
@@ -324,6 +329,7 @@ fn randomized_recordings_are_covered_by_their_uncertainty() {
                 t.inside += usize::from(inside);
                 t.inside1 += usize::from(z.abs() <= 1.0);
                 t.unwarned_outside += usize::from(!inside && !warned);
+                t.unwarned_beyond4 += usize::from(z.abs() > 4.0 && !warned);
                 t.z_sum_sq += z * z;
             }
             if !inside {
@@ -361,24 +367,27 @@ fn randomized_recordings_are_covered_by_their_uncertainty() {
     for e in &errors {
         eprintln!("  stopped: {e}");
     }
-    // Issue 17 asks for 97 % inside 3 sigma and no figure outside without a warning. Measured
-    // on this draw (seed 17, 100 recordings per mode): 95.5 % (573 of 597 figures, one run
-    // stopped) and 17 unwarned, mostly dithered records with lost samples and rate-biased
-    // records with table jitter. Until those are solved this guards today's level: the draw is
-    // fixed, so a drop below it is a change of the code, not chance (the binomial standard
-    // deviation of the fraction is 0.85 %, and 93 % is three of them below 95.5 %).
+    // Issue 17 asks for 97 % inside 3 sigma and no figure off by more than 3 sigma without a
+    // warning. With correct sigmas, 0.27 % of Gaussian figures fall outside 3 sigma by chance
+    // (1.6 of 600), so "not one" is read as: no unwarned figure beyond 4 sigma (0.04 expected
+    // by chance), and unwarned ones beyond 3 sigma no more than chance allows (at most 5: a
+    // Poisson count of mean 1.6 exceeds 5 with probability 0.6 %).
     let total = &tallies["all"];
     let counted = total.figures + 3 * total.errors;
     assert!(
-        total.inside as f64 >= 0.93 * counted as f64,
+        total.inside as f64 >= 0.97 * counted as f64,
         "{} of {} figures inside 3 sigma ({} runs stopped)",
         total.inside,
         total.figures,
         total.errors
     );
+    assert_eq!(
+        total.unwarned_beyond4, 0,
+        "figures off by more than 4 sigma without a warning"
+    );
     assert!(
-        total.unwarned_outside <= 17,
-        "{} figures off by more than 3 sigma without a warning (17 today)",
+        total.unwarned_outside <= 5,
+        "{} figures off by more than 3 sigma without a warning (chance: 1.6)",
         total.unwarned_outside
     );
 }

@@ -1453,32 +1453,6 @@ mod tests {
         }
     }
 
-    #[test]
-    #[ignore = "exploration"]
-    fn explore_counter() {
-        for (c, rw) in [
-            (0.29, 0.1),
-            (0.707, 0.1),
-            (0.381_966, 0.1),
-            (0.29, 0.15),
-            (0.707, 0.15),
-            (0.381_966, 0.15),
-            (0.29, 0.2),
-            (0.707, 0.2),
-        ] {
-            let mut acc = [0.0; 11];
-            for seed in 0..20 {
-                let y = simulate(seed, 18000, 0.0, Quant::Counter { s: 1.0, c, rw });
-                let (taus, _, av) = allan_of(&y, 1.0);
-                for k in 0..11 {
-                    acc[k] += av[k] * taus[k] * taus[k] / 0.25 / 20.0;
-                }
-            }
-            let r: Vec<String> = acc.iter().map(|a| format!("{a:.2}")).collect();
-            eprintln!("c={c} rw={rw}: {}", r.join(" "));
-        }
-    }
-
     #[derive(Debug)]
     struct McStats {
         runs: usize,
@@ -1689,10 +1663,15 @@ mod tests {
                 .iter()
                 .filter(|&&v| v < 1.0 - 0.99f64.powf(1.0 / 3.0))
                 .count();
+            let band = 3.0 * (0.05f64 * 0.95 / 400.0).sqrt();
             eprintln!(
-                "{name}: fraction p < 0.05 {below:.3} (binomial band 0.05 +- {:.3}), mean p {mean:.3}, poor (p < 0.0033) {poor}/400",
-                3.0 * (0.05f64 * 0.95 / 400.0).sqrt()
+                "{name}: fraction p < 0.05 {below:.3} (binomial band 0.05 +- {band:.3}), mean p {mean:.3}, poor (p < 0.0033) {poor}/400"
             );
+            // On data the model describes the p-value is uniform; the counter's deterministic
+            // pattern is not the model (the floor absorbs it, so its p-values run high).
+            if name.starts_with("white") {
+                assert!((below - 0.05).abs() <= band, "{name}: {below}");
+            }
         }
     }
 

@@ -166,7 +166,8 @@ pub fn gap_step(before: &[f64], after: &[f64], lost: usize) -> StepMoments {
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| {
             (a.min(p.1), b.max(p.1))
         });
-    if hi - lo >= 2.0 && readings_look_scrambled(&residuals[..n], &residuals[n..]) {
+    // (Counts converted back from a rate are whole only to rounding: a span of 2 is > 1.5.)
+    if hi - lo > 1.5 && readings_look_scrambled(&residuals[..n], &residuals[n..]) {
         return SCRAMBLED_STEP;
     }
     let steady = residuals.iter().all(|r| r.abs() <= 1.0 + 3.0 / n as f64);
@@ -377,7 +378,12 @@ mod tests {
                 let mut rng = ChaCha8Rng::seed_from_u64(seed);
                 let mut reading = |k: i64| (rate * k as f64 + rng.random::<f64>()).floor();
                 let readings: Vec<f64> = (-201..202).map(&mut reading).collect();
-                let counts: Vec<f64> = readings.windows(2).map(|w| w[1] - w[0]).collect();
+                // As `gaps` reads them: pulses to a rate and back, whole only to rounding.
+                let (w, fs) = (2.796_855_928_781_904, 200.0);
+                let counts: Vec<f64> = readings
+                    .windows(2)
+                    .map(|r| ((r[1] - r[0]) * w * fs / 3600.0) * (3600.0 / fs / w))
+                    .collect();
                 let (before, after) = (&counts[..200], &counts[201..401]);
                 hits += usize::from(gap_step(before, after, 1) == SCRAMBLED_STEP);
             }

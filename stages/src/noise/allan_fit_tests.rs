@@ -407,6 +407,11 @@ fn jitter_monte_carlo() {
             100.0 * sigma_sum / runs as f64,
             p_sum / runs as f64
         );
+        // 3 sigma misses 0.27 %: three or more of 60 outside has probability 7e-4.
+        assert!(
+            inside as u64 >= runs - 2,
+            "jitter {jitter}: {inside}/{runs} inside 3 sigma"
+        );
     }
 }
 
@@ -544,6 +549,14 @@ fn lost_samples_monte_carlo() {
                 100.0 * sd / (runs as f64).sqrt(),
                 100.0 * sd
             );
+            // With the steps read from the counts the corrected N is covered (two or more of
+            // 24 outside 3 sigma has probability 0.2 %); the other two are for comparison.
+            if label == "steps" {
+                assert!(
+                    inside as u64 >= runs - 1,
+                    "pulse {pulse}: {inside}/{runs} inside 3 sigma"
+                );
+            }
         }
     }
 }
@@ -553,8 +566,8 @@ fn lost_samples_monte_carlo() {
 // ------------------------------------------------------------------------------------------
 
 /// A shipped recipe with the simulator (`sim`, TOML inline-table body) as its source stage
-/// `source`, the fit's `tau_min` replaced when asked, and, unless `gaps` is set, without its
-/// `gaps` stage (the fit then reads the Allan table alone, as before the recipes had one).
+/// `source`, and, unless `gaps` is set, without its `gaps` stage (the fit then reads the Allan
+/// table alone, as before the recipes had one).
 fn recipe_on_sim(file: &str, source: &str, sim: &str, gaps: bool) -> String {
     let recipe = std::fs::read_to_string(format!(
         "{}/../pipelines/{file}",
@@ -570,9 +583,6 @@ fn recipe_on_sim(file: &str, source: &str, sim: &str, gaps: bool) -> String {
         &recipe[end..]
     )
     .replace("[results]\nkeep = [", "[results]\nkeep = [\"fit\", ");
-    if let Ok(t) = std::env::var("SAGNAC_EXPLORE_TAU_MIN") {
-        text = text.replace("tau_min = 64.0", &format!("tau_min = {t}"));
-    }
     if !gaps {
         let start = text
             .find("[stages.gaps]")
@@ -730,6 +740,12 @@ fn lost_samples_study_on_the_recipes() {
             z.iter().filter(|v| v.abs() <= 3.0).count(),
             z.len(),
         );
+        // Three or more of 36 outside 3 sigma has probability 1.4e-4.
+        let outside = z.iter().filter(|v| v.abs() > 3.0).count();
+        assert!(
+            outside <= 2,
+            "{mode}, {pulse} arcsec: {outside} of 36 outside 3 sigma"
+        );
     }
 }
 
@@ -740,45 +756,4 @@ fn string_at(t: &Table, c: &str, row: usize) -> String {
         .unwrap()
         .value(row)
         .to_owned()
-}
-
-/// The shipped rate-biased recipe on simulated records (the simulator's defaults for the
-/// mode, bias instability off as in the recipe's study): the fit table's quality columns and
-/// the notes, for the report. `SAGNAC_EXPLORE_S` sets the duration, `SAGNAC_EXPLORE_TAU_MIN`
-/// the fit's `tau_min`.
-#[test]
-#[ignore = "exploration: four simulated records through the whole recipe"]
-fn explore_rate_biased_recipe_quality() {
-    let duration: f64 = std::env::var("SAGNAC_EXPLORE_S")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(7200.0);
-    for seed in 1..=4u64 {
-        let text = recipe_on_sim(
-            "arw_rate_biased.toml",
-            "read",
-            &rate_biased_sim(seed, 1.0, 0.0, duration),
-            true,
-        );
-        let (fit, warnings, notes) = run_recipe(&text);
-        let n = fit.f64_values("N").unwrap();
-        let e = fit.f64_values("N_err").unwrap();
-        let c = fit.f64_values("chi2_dof").unwrap();
-        let p = fit.f64_values("p_value").unwrap();
-        for g in 0..3 {
-            eprintln!(
-                "seed {seed} gyro {g}: N = {:.6} +- {:.6} ({:+.1} sigma), chi2/dof {:.2}, p {:.3}",
-                n[g],
-                e[g],
-                (n[g] - 0.00033) / e[g],
-                c[g],
-                p[g]
-            );
-        }
-        for m in notes.iter().chain(&warnings) {
-            if m.starts_with("fit:") {
-                eprintln!("  {m}");
-            }
-        }
-    }
 }

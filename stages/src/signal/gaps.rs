@@ -71,7 +71,7 @@ pub fn factory() -> TypedFactory<GapsParams> {
             ),
             PortDoc::new(
                 "steps",
-                "per counter column `channel, gaps, duration_s, step_var_sum, step_var_sum_std, step_var_mean` over the gaps whose step reaches the Allan variance (all, or with `block_s` those that empty no block): the expected sum over the gaps of the squared quantisation step s (pulse^2; 1/6 per gap for independent uniform counter fractions, f (1 - f) for a steady rate advancing f pulse per row beyond whole pulses), the standard deviation of the realised sum about it, and the mean per gap. Empty without `columns`",
+                "per counter column `channel, gaps, duration_s, step_var_sum, step_var_sum_std, step_var_mean` over the gaps whose step reaches the Allan variance (all, or with `block_s` those that empty no block; `duration_s` is then the span less the gaps left out): the expected sum over the gaps of the squared quantisation step s (pulse^2; 1/6 per gap for independent uniform counter fractions, f (1 - f) for a steady rate advancing f pulse per row beyond whole pulses), the standard deviation of the realised sum about it, and the mean per gap. Empty without `columns`",
             ),
         ],
         example: "[stages.gaps]\ntype = \"gaps\"\ninputs = [\"read\"]\nparams = { columns = [\"gyro_x\", \"gyro_y\", \"gyro_z\"] }\n".into(),
@@ -332,6 +332,11 @@ impl Stage for Gaps {
             .copied()
             .filter(|g| block_len.is_none_or(|len| !g.empties_a_block(len)))
             .collect();
+        // The time the counted steps are spread over: the span less the gaps left out (the
+        // Allan variance has no term there), so that `allan_fit` gets their rate right.
+        let left_out: u64 =
+            gaps.iter().map(|g| g.lost).sum::<u64>() - counted.iter().map(|g| g.lost).sum::<u64>();
+        let steps_duration = (span - left_out) as f64 / fs;
         let steps: Vec<Result<(f64, f64), StageError>> = self
             .params
             .columns
@@ -367,7 +372,7 @@ impl Stage for Gaps {
             Arc::new(UInt64Array::from_iter_values(
                 self.params.columns.iter().map(|_| n_gaps),
             )),
-            f64_array(vec![duration; sums.len()]),
+            f64_array(vec![steps_duration; sums.len()]),
             f64_array(sums.iter().map(|s| s.0).collect()),
             f64_array(sums.iter().map(|s| s.1).collect()),
             f64_array(
@@ -547,6 +552,13 @@ mod tests {
         assert_eq!(gaps(&blocked[0]), 5);
         assert_eq!(gaps(&all[1]), 5);
         assert_eq!(gaps(&blocked[1]), 3);
+        // The steps' duration leaves out the 200 + 399 rows of the two gaps left out.
+        assert_eq!(all[1].f64_values("duration_s").unwrap(), vec![20.0]);
+        assert_eq!(
+            blocked[1].f64_values("duration_s").unwrap(),
+            vec![(4000.0 - 599.0) / 200.0]
+        );
+        assert_eq!(blocked[0].f64_values("duration_s").unwrap(), vec![20.0]);
         let oracle =
             |first: u64, n: u64| (first..first + n).any(|s| s % 200 == 0 && s + 200 <= first + n);
         let kept = [(300, 1), (850, 250), (1600, 200), (2001, 399), (2601, 199)]
