@@ -230,7 +230,7 @@ fn noise_floor(angle: &[f64], rate: &[f64], h: usize, span: f64) -> MotionNoise 
 /// exactly linear record). A record whose only motion moves a whole number of counts per
 /// sample shows no single count and gives a multiple of the step: a higher floor, never a
 /// lower one.
-fn resolution(angle: &[f64], floor: f64) -> f64 {
+pub fn resolution(angle: &[f64], floor: f64) -> f64 {
     let smallest = angle
         .windows(3)
         .map(|w| (w[2] - 2.0 * w[1] + w[0]).abs())

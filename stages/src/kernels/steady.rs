@@ -77,6 +77,15 @@ impl SteadyOptions {
     pub fn floor_for_pulse(pulse_arcsec: f64) -> f64 {
         0.01 * pulse_arcsec / (360.0 * 3600.0)
     }
+
+    /// The floor for an encoder that rounds to `step_deg`: its rounding moves each zero
+    /// crossing by up to a step over the rate, so a period can read up to two steps of angle
+    /// off, `2 q / 360 deg`, on a table that turned at one rate. A table whose jitter is far
+    /// below the step repeats its periods exactly until the jitter tips one sample over a
+    /// step; without this floor those turns would be judged unsteady.
+    pub fn floor_for_encoder(step_deg: f64) -> f64 {
+        2.0 * step_deg / 360.0
+    }
 }
 
 fn adjacent(a: &Revolution, b: &Revolution) -> bool {

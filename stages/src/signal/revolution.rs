@@ -13,10 +13,12 @@ use serde::Deserialize;
 
 use crate::columns::unit_in;
 use crate::kernels::angle::{unwrap_in_place, winding, wrap_in_turn, wrap_tau};
+use crate::kernels::motion::resolution;
 use crate::kernels::revolution::{Revolution, RevolutionCut, cut_revolutions};
 use crate::kernels::rounding;
 use crate::kernels::scan::first_non_finite;
 use crate::kernels::steady::{SteadyCut, SteadyOptions, Stretch, steady_revolutions};
+use crate::signal::sync::SOURCE_COLUMN_KEY;
 use crate::units::{Kind, Unit};
 
 /// What happens to rows that are in no complete revolution.
@@ -111,7 +113,7 @@ pub fn factory() -> TypedFactory<RevolutionParams> {
             ParamDoc::optional("time", "string", "\"time\"", "time column"),
             ParamDoc::optional("tolerance_deg", "float", "0.01", "backward step tolerated inside a revolution (encoder noise); a larger one is a turn back and makes the revolution incomplete").unit("deg"),
             ParamDoc::optional("incomplete", "\"drop\" | \"keep\"", "\"drop\"", "rows in no complete revolution: left out, or kept with a null `revolution`"),
-            ParamDoc::optional("rate_tolerance", "\"auto\" | float", "\"auto\"", "a whole revolution is kept only when the table turned it at its steady rate: its period within this fraction of the median period of its stretch of adjacent revolutions. auto: `steady_sigmas` robust standard deviations of the record's own revolution-to-revolution period scatter (1.4826 MAD of consecutive relative period differences over sqrt 2: encoder noise, table jitter and rate instability together), at least the period error that moves one turn's angle by a hundredth of a pulse (0.01 w / 360 deg, w the smallest pulse weight of the file metadata, 1 arcsec without one). Each tilted gyro carries the table rate (124 713 deg/h at 60 deg/s), so a turn 1e-5 slow is a 1.2 deg/h step in its block mean: a revolution that overlaps a spin-up, slow-down or rate change by more than a sample or two is dropped, for any start angle"),
+            ParamDoc::optional("rate_tolerance", "\"auto\" | float", "\"auto\"", "a whole revolution is kept only when the table turned it at its steady rate: its period within this fraction of the median period of its stretch of adjacent revolutions. auto: `steady_sigmas` robust standard deviations of the record's own revolution-to-revolution period scatter (1.4826 MAD of consecutive relative period differences over sqrt 2: encoder noise, table jitter and rate instability together), at least the period error that moves one turn's angle by a hundredth of a pulse (0.01 w / 360 deg, w the smallest pulse weight of the file metadata, 1 arcsec without one), and at least the two encoder steps by which rounding can move a period (2 q / 360 deg, q the smallest step of the recorded angle: of the column `sync` compensated when the angle is its output). Each tilted gyro carries the table rate (124 713 deg/h at 60 deg/s), so a turn 1e-5 slow is a 1.2 deg/h step in its block mean: a revolution that overlaps a spin-up, slow-down or rate change by more than a sample or two is dropped, for any start angle"),
             ParamDoc::optional("steady_sigmas", "float", "5", "with `rate_tolerance = \"auto\"`: the tolerance in robust standard deviations of the period (5: a plateau revolution of Gaussian scatter is lost with probability 6e-7)"),
             ParamDoc::optional("stretches", "\"one_rate\" | \"all\"", "\"one_rate\"", "one_rate: only the steady stretches at the signed rate of the longest one are kept (the others are dropped and named with their times and rates): each tilted gyro's table-rate part differs between rates and directions, and a later stage that fits one constant (harmonic_fit, detrend) would see a step; all: every steady stretch (for procedures that compare rates)"),
             ParamDoc::optional("min_revolutions", "integer", "3", "a steady stretch (adjacent revolutions, one direction, consecutive periods within the tolerance) needs this many steady revolutions; on a ramp every revolution has a new rate and none is kept. Plateau changes, pauses and reversals make separate stretches (column `stretch` of `segments`)"),
@@ -215,6 +217,43 @@ impl RevolutionStage {
         Ok(unit.expect("checked"))
     }
 
+    /// The column whose rounding the angle carries: the recorded angle that `sync`
+    /// interpolated into it (its field metadata names it), when the input has it as a Float64
+    /// angle, or the angle itself.
+    fn rounding_column(&self, schema: &Schema) -> String {
+        schema
+            .field_with_name(&self.params.angle)
+            .ok()
+            .and_then(|f| f.metadata().get(SOURCE_COLUMN_KEY))
+            .filter(|source| {
+                schema.field_with_name(source).is_ok_and(|f| {
+                    f.data_type() == &DataType::Float64
+                        && unit_in(f, &[Kind::Angle], "angle").is_ok()
+                })
+            })
+            .cloned()
+            .unwrap_or_else(|| self.params.angle.clone())
+    }
+
+    /// The encoder's rounding step in deg, as seen in the recorded angle (0 when it shows
+    /// none): see [`SteadyOptions::floor_for_encoder`].
+    fn encoder_step_deg(&self, input: &Table) -> Result<f64, StageError> {
+        let name = self.rounding_column(input.schema());
+        let field = input.schema().field_with_name(&name).expect("planned");
+        let unit = unit_in(field, &[Kind::Angle], "angle")
+            .map_err(|e| StageError::Internal(e.to_string()))?;
+        let to_deg = unit.si.to_degrees();
+        let deg: Vec<f64> = input
+            .f64_column(&name)?
+            .iter()
+            .map(|a| a * to_deg)
+            .collect();
+        // A second difference of three angles is computed to about 4 ulp of the largest (at
+        // least of 1 deg): anything smaller is float rounding, not the encoder's.
+        let largest = deg.iter().fold(1.0f64, |m, a| m.max(a.abs()));
+        Ok(resolution(&deg, 8.0 * f64::EPSILON * largest))
+    }
+
     fn main_schema(&self, input: &Schema) -> SchemaRef {
         let mut fields: Vec<Field> = input.fields().iter().map(|f| f.as_ref().clone()).collect();
         fields.push(Field::new(
@@ -233,7 +272,14 @@ impl Stage for RevolutionStage {
         Ok(
             StagePlan::new(vec![self.main_schema(&inputs[0]), segments_schema()])
                 .needs(vec![Needs::Columns {
-                    columns: vec![self.params.angle.clone(), self.params.time.clone()],
+                    columns: {
+                        let mut c = vec![self.params.angle.clone(), self.params.time.clone()];
+                        let rounding = self.rounding_column(&inputs[0]);
+                        if rounding != self.params.angle {
+                            c.push(rounding);
+                        }
+                        c
+                    },
                     passthrough: true,
                 }])
                 .whole_series(),
@@ -261,7 +307,9 @@ impl Stage for RevolutionStage {
         let whole = cut_revolutions(&theta, &time, self.params.tolerance_deg.to_radians());
         let options = SteadyOptions {
             sigmas: self.params.steady_sigmas,
-            floor: SteadyOptions::floor_for_pulse(smallest_pulse_arcsec(input.schema())),
+            floor: SteadyOptions::floor_for_pulse(smallest_pulse_arcsec(input.schema())).max(
+                SteadyOptions::floor_for_encoder(self.encoder_step_deg(input)?),
+            ),
             fixed: self.fixed_tolerance,
             min_revolutions: self.params.min_revolutions,
         };

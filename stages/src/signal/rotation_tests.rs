@@ -158,6 +158,53 @@ fn revolutions_carry_the_true_table_angle_through_lost_rows_and_a_cut_end() {
     assert!(last_time < 41.0 - 1.0, "the cut last turn is dropped");
 }
 
+/// A table at 60 deg/s from the first row whose jitter (0.02 arcsec) is far below the encoder's
+/// 1e-4 deg step: its periods repeat exactly until the jitter tips a sample over a step, which
+/// moves a crossing by up to a step. Those turns are steady; the encoder floor keeps them, also
+/// when `sync` interpolates the angle, where the step no longer shows.
+#[test]
+fn turns_that_only_the_encoder_rounding_moves_are_steady() {
+    let mut p = rate_biased(1028, 1800.0);
+    p.pulse_weight_arcsec = [2.33, 0.86, 2.51];
+    p.rest_s = 0.0;
+    p.spin_up_s = Some(0.0);
+    p.delay_s = 0.0039;
+    p.table_jitter_arcsec = 0.02;
+    p.inner_start_deg = 79.97;
+    let stages = r#"
+[stages.rate]
+type = "scale"
+inputs = ["sim"]
+params = { columns = ["gyro_x", "gyro_y", "gyro_z"], to = "deg/h" }
+
+[stages.sync]
+type = "sync"
+inputs = ["rate"]
+params = { columns = ["gyro_x", "gyro_y", "gyro_z"], angle = "inner_angle", fallback_delay_s = DELAY }
+
+[stages.revolution]
+type = "revolution"
+inputs = ["sync"]
+params = { angle = "table_angle" }
+
+[results]
+keep = ["revolution"]
+"#;
+    for delay in ["0.0", "0.0039"] {
+        let (out, _) = run_on(&p, &stages.replace("DELAY", delay));
+        let seg = result(&out, "revolution.segments");
+        // 300 turns in 1800 s; the first and the last are cut by the record's ends.
+        assert_eq!(seg.num_rows(), 299, "delay {delay}: {:?}", out.warnings);
+        assert!(
+            !out.warnings
+                .iter()
+                .any(|w| w.contains("not turned at a steady rate")),
+            "{:?}",
+            out.warnings
+        );
+    }
+}
+
 #[test]
 fn only_revolutions_at_the_steady_rate_are_kept_through_pauses_rate_changes_and_reversals() {
     use crate::kernels::simulate::Segment;

@@ -290,6 +290,10 @@ struct Resolved {
     quantum_deg: f64,
 }
 
+/// Field metadata of the compensated angle: the name of the recorded angle column it was made
+/// from.
+pub const SOURCE_COLUMN_KEY: &str = "source_column";
+
 fn nullable(name: &str, dt: DataType, unit: Option<&str>) -> Field {
     let f = field(name, dt, unit);
     let md = f.metadata().clone();
@@ -450,7 +454,12 @@ impl SyncStage {
 
     fn main_schema(&self, schema: &Schema) -> SchemaRef {
         let mut fields: Vec<Field> = schema.fields().iter().map(|f| f.as_ref().clone()).collect();
-        fields.push(field(&self.params.output, DataType::Float64, Some("deg")));
+        // The compensated angle is interpolated, so the encoder's rounding no longer shows in
+        // it; the column it came from is named for stages that need that rounding.
+        let out = field(&self.params.output, DataType::Float64, Some("deg"));
+        let mut md = out.metadata().clone();
+        md.insert(SOURCE_COLUMN_KEY.to_owned(), self.params.angle.clone());
+        fields.push(out.with_metadata(md));
         Arc::new(Schema::new_with_metadata(fields, schema.metadata().clone()))
     }
 }
