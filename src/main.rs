@@ -312,6 +312,7 @@ fn cmd_run(
         }
         Err(f @ RunFailure::Failed(_)) => {
             progress.finish();
+            progress.print_before_failure();
             eprintln!("{f}");
             ExitCode::from(EXIT_FAILED)
         }

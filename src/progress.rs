@@ -14,6 +14,8 @@ pub struct TerminalProgress {
     running: Mutex<Vec<String>>,
     /// With `--timings`: per stage id, total wall seconds and the number of runs.
     timings: Option<Mutex<Vec<(String, f64, usize)>>>,
+    /// Warnings and notes of failed runs, printed with their error.
+    before_failure: Mutex<Vec<String>>,
 }
 
 impl TerminalProgress {
@@ -31,6 +33,16 @@ impl TerminalProgress {
             bar,
             running: Mutex::new(Vec::new()),
             timings: timings.then(|| Mutex::new(Vec::new())),
+            before_failure: Mutex::new(Vec::new()),
+        }
+    }
+
+    /// Prints on stderr what the stages of a failed run said before it failed.
+    pub fn print_before_failure(&self) {
+        if let Ok(lines) = self.before_failure.lock() {
+            for l in lines.iter() {
+                eprintln!("{l}");
+            }
         }
     }
 
@@ -57,6 +69,13 @@ impl TerminalProgress {
 }
 
 impl Progress for TerminalProgress {
+    fn run_failed(&self, warnings: &[String], notes: &[String]) {
+        if let Ok(mut lines) = self.before_failure.lock() {
+            lines.extend(notes.iter().map(|n| format!("note: {n}")));
+            lines.extend(warnings.iter().map(|w| format!("warning: {w}")));
+        }
+    }
+
     fn stage_started(&self, stage: &str) {
         if let Ok(mut r) = self.running.lock() {
             r.push(stage.to_owned());

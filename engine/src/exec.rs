@@ -58,6 +58,9 @@ impl Drop for RunOutput {
 pub trait Progress: Sync {
     fn stage_started(&self, _stage: &str) {}
     fn stage_finished(&self, _stage: &str, _seconds: f64) {}
+    /// A run failed: the warnings and notes its stages gave before it did (the error itself
+    /// is the run's result). They often say why, and would otherwise be lost with the run.
+    fn run_failed(&self, _warnings: &[String], _notes: &[String]) {}
 }
 
 /// No progress reporting.
@@ -211,6 +214,9 @@ pub fn execute_into(
         notes: notes.into_inner().expect("notes lock"),
         staged: staged.into_inner().expect("staged lock"),
     };
+    if result.is_err() {
+        progress.run_failed(&out.warnings, &out.notes);
+    }
     result?;
     for r in &p.results {
         let table = outputs[r.node].lock().expect("outputs lock")[r.port]

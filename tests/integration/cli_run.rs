@@ -128,14 +128,22 @@ fn thread_count_does_not_change_results() {
 #[test]
 fn a_failed_run_leaves_no_results() {
     let dir = tempfile::tempdir().unwrap();
-    // 3 s of data: less than the Allan analysis needs.
-    simulated_recording(dir.path(), "short.parquet", &["duration_s=3"]);
+    // 3 s of data, with a lost row: less than the Allan analysis needs.
+    simulated_recording(
+        dir.path(),
+        "short.parquet",
+        &["duration_s=3", "dropped_rows=[100]"],
+    );
     let o = sagnac(
         dir.path(),
         &["run", &recipe(), "-i", "short.parquet", "-o", "out"],
     );
     assert_eq!(o.code, 1, "{}{}", o.stdout, o.stderr);
     assert!(o.stderr.contains("stage `"), "{}", o.stderr);
+    // What the stages said before the failure is printed with it, before the error.
+    let warned = o.stderr.find("warning: gaps: 1 gaps (1 rows lost)");
+    let failed = o.stderr.find("stage `");
+    assert!(warned.is_some() && warned < failed, "{}", o.stderr);
     assert!(!dir.path().join("out").exists());
     let leftovers: Vec<_> = std::fs::read_dir(dir.path())
         .unwrap()
