@@ -62,19 +62,48 @@ pub fn grid_index(chunks: &[&[f64]], t0: f64, fs: f64) -> Result<Vec<u64>, GridE
 
 /// The first row that [`grid_index`] refuses, by the obvious walk.
 fn first_grid_error(chunks: &[&[f64]], t0: f64, fs: f64) -> GridError {
+    walk_grid(chunks, t0, fs, |_, _| {}).expect_err("called on a column grid_index refused")
+}
+
+/// Walks the rows of `chunks` (consecutive pieces of one time column) in order and calls
+/// `visit(row, k)` with each row's sample-grid index `k = round((t - t0) fs)`, checked as
+/// [`grid_index`] checks it; stops at the first row it refuses. No index is stored, so a
+/// caller that only needs the steps between rows (the gaps) costs no memory per row.
+pub fn walk_grid(
+    chunks: &[&[f64]],
+    t0: f64,
+    fs: f64,
+    mut visit: impl FnMut(usize, u64),
+) -> Result<(), GridError> {
     let mut prev: Option<f64> = None;
     for (row, &time) in chunks.iter().flat_map(|c| c.iter()).enumerate() {
         let x = (time - t0) * fs;
         let k = x.round_ties_even();
         if !x.is_finite() || (x - k).abs() > 0.25 || k < 0.0 {
-            return GridError::OffGrid { row, time };
+            return Err(GridError::OffGrid { row, time });
         }
         if prev.is_some_and(|p| k <= p) {
-            return GridError::NotIncreasing { row, time };
+            return Err(GridError::NotIncreasing { row, time });
         }
         prev = Some(k);
+        visit(row, k as u64);
     }
-    unreachable!("called on a column grid_index refused")
+    Ok(())
+}
+
+impl GridError {
+    /// The message for a time column sampled at `fs` Hz.
+    #[must_use]
+    pub fn message(self, fs: f64) -> String {
+        match self {
+            Self::OffGrid { row, time } => {
+                format!("row {row} (time {time} s) is off the {fs} Hz sample grid")
+            }
+            Self::NotIncreasing { row, time } => {
+                format!("time does not increase at row {row} (time {time} s)")
+            }
+        }
+    }
 }
 
 /// Splits rows with grid indices `index` (non-decreasing, starting anywhere) into blocks of

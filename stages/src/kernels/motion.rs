@@ -203,10 +203,7 @@ pub fn table_motion(time: &[f64], angle: &[f64], sample_rate_hz: f64) -> Motion 
 /// The noise floor and thresholds (module documentation).
 fn noise_floor(angle: &[f64], rate: &[f64], h: usize, span: f64) -> MotionNoise {
     let mad = rate_noise(rate, h);
-    // Angles are taken as no finer than the float precision of 1 deg (an all-zero record).
-    let largest = angle.iter().fold(1.0f64, |m, a| m.max(a.abs()));
-    let ulp = f64::EPSILON * largest;
-    // A second difference of three angles is computed to about 4 ulp.
+    let ulp = angle_ulp(angle);
     let q = resolution(angle, 8.0 * ulp);
     let rounding = q / (6f64.sqrt() * span);
     let float = 4.0 * ulp / span;
@@ -223,6 +220,18 @@ fn noise_floor(angle: &[f64], rate: &[f64], h: usize, span: f64) -> MotionNoise 
     }
 }
 
+/// The float precision of angles in deg: an ulp of the largest, taken as no finer than that
+/// of 1 deg (an all-zero record).
+fn angle_ulp(angle: &[f64]) -> f64 {
+    f64::EPSILON * angle.iter().fold(1.0f64, |m, a| m.max(a.abs()))
+}
+
+/// The encoder's rounding step of angles in deg: [`resolution`] above their float precision
+/// (a second difference of three angles is computed to about 4 ulp, so 8 ulp).
+pub fn encoder_step(angle: &[f64]) -> f64 {
+    resolution(angle, 8.0 * angle_ulp(angle))
+}
+
 /// The smallest second difference of the angle above `floor` (its float precision): the
 /// encoder's step when the angles are rounded (a step of one count shows as a second
 /// difference of one count; motion and noise only make multiples of it), near zero for
@@ -230,7 +239,7 @@ fn noise_floor(angle: &[f64], rate: &[f64], h: usize, span: f64) -> MotionNoise 
 /// exactly linear record). A record whose only motion moves a whole number of counts per
 /// sample shows no single count and gives a multiple of the step: a higher floor, never a
 /// lower one.
-pub fn resolution(angle: &[f64], floor: f64) -> f64 {
+fn resolution(angle: &[f64], floor: f64) -> f64 {
     let smallest = angle
         .windows(3)
         .map(|w| (w[2] - 2.0 * w[1] + w[0]).abs())

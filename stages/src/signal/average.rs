@@ -14,9 +14,7 @@ use sagnac_engine::{
 use serde::Deserialize;
 
 use crate::columns::numeric_columns;
-use crate::kernels::block_mean::{
-    Blocks, GridError, block_layout, block_means_chunked, grid_index,
-};
+use crate::kernels::block_mean::{Blocks, block_layout, block_means_chunked, grid_index};
 
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -166,15 +164,7 @@ impl Stage for Average {
         };
         // Sample index on the nominal grid; a row more than a quarter sample off the grid
         // means the time column is not regular, which block means cannot honour.
-        let index = grid_index(&time, t0, l.fs).map_err(|e| match e {
-            GridError::OffGrid { row, time } => StageError::data(format!(
-                "row {row} (time {time} s) is off the {} Hz sample grid",
-                l.fs
-            )),
-            GridError::NotIncreasing { row, time } => StageError::data(format!(
-                "time does not increase at row {row} (time {time} s)"
-            )),
-        })?;
+        let index = grid_index(&time, t0, l.fs).map_err(|e| StageError::data(e.message(l.fs)))?;
         let blocks = block_layout(&index, l.block_len);
         if blocks.ranges.is_empty() {
             return Err(StageError::data(format!(

@@ -15,9 +15,8 @@ use sagnac_engine::{
 use serde::Deserialize;
 
 use crate::columns::numeric_columns;
-use crate::kernels::block_mean::GridError;
+use crate::kernels::block_mean::{GridError, walk_grid};
 use crate::kernels::lost_samples::{StepMoments, WINDOW_ROWS, gap_step};
-use crate::kernels::rounding;
 use crate::noise::allan_fit::QUANTUM_KEY_PREFIX;
 use crate::units::{Kind, Unit, factor};
 
@@ -78,7 +77,7 @@ pub fn factory() -> TypedFactory<GapsParams> {
     };
     TypedFactory::new(doc, |p: GapsParams, _ctx: &CreateCtx| {
         let mut seen = std::collections::BTreeSet::new();
-        let errors: Vec<ParamError> = p
+        let mut errors: Vec<ParamError> = p
             .columns
             .iter()
             .enumerate()
@@ -87,7 +86,6 @@ pub fn factory() -> TypedFactory<GapsParams> {
                 ParamError::new(format!("columns[{i}]"), format!("`{c}` is listed twice"))
             })
             .collect();
-        let mut errors = errors;
         if let Some(b) = p.block_s
             && !(b.is_finite() && b > 0.0)
         {
@@ -155,28 +153,20 @@ impl Gap {
 /// after its predecessor is reported as `grid_index` would.
 fn gaps_of(chunks: &[&[f64]], t0: f64, fs: f64) -> Result<(Vec<Gap>, u64), GridError> {
     let mut gaps = Vec::new();
-    let mut prev: Option<f64> = None;
-    for (row, &time) in chunks.iter().flat_map(|c| c.iter()).enumerate() {
-        let x = (time - t0) * fs;
-        let k = rounding::nearest(x);
-        if !(x.is_finite() && (x - k).abs() <= 0.25 && k >= 0.0) {
-            return Err(GridError::OffGrid { row, time });
-        }
-        if let Some(p) = prev {
-            if k <= p {
-                return Err(GridError::NotIncreasing { row, time });
-            }
-            if k - p > 1.0 {
-                gaps.push(Gap {
-                    row_before: row - 1,
-                    index_before: p as u64,
-                    lost: (k - p - 1.0) as u64,
-                });
-            }
+    let mut prev: Option<u64> = None;
+    walk_grid(chunks, t0, fs, |row, k| {
+        if let Some(p) = prev
+            && k - p > 1
+        {
+            gaps.push(Gap {
+                row_before: row - 1,
+                index_before: p,
+                lost: k - p - 1,
+            });
         }
         prev = Some(k);
-    }
-    Ok((gaps, prev.map_or(0, |p| p as u64 + 1)))
+    })?;
+    Ok((gaps, prev.map_or(0, |p| p + 1)))
 }
 
 impl Gaps {
@@ -284,14 +274,7 @@ impl Stage for Gaps {
         let Some(&t0) = time.iter().find_map(|c| c.first()) else {
             return Err(StageError::data("the input has no rows"));
         };
-        let (gaps, span) = gaps_of(&time, t0, fs).map_err(|e| match e {
-            GridError::OffGrid { row, time } => StageError::data(format!(
-                "row {row} (time {time} s) is off the {fs} Hz sample grid"
-            )),
-            GridError::NotIncreasing { row, time } => StageError::data(format!(
-                "time does not increase at row {row} (time {time} s)"
-            )),
-        })?;
+        let (gaps, span) = gaps_of(&time, t0, fs).map_err(|e| StageError::data(e.message(fs)))?;
         let rows = input.num_rows();
         let duration = span as f64 / fs;
         let lost: u64 = gaps.iter().map(|g| g.lost).sum();

@@ -13,7 +13,7 @@ use serde::Deserialize;
 
 use crate::columns::unit_in;
 use crate::kernels::angle::{unwrap_in_place, winding, wrap_in_turn, wrap_tau};
-use crate::kernels::motion::resolution;
+use crate::kernels::motion::encoder_step;
 use crate::kernels::revolution::{Revolution, RevolutionCut, cut_revolutions};
 use crate::kernels::rounding;
 use crate::kernels::scan::first_non_finite;
@@ -248,10 +248,7 @@ impl RevolutionStage {
             .iter()
             .map(|a| a * to_deg)
             .collect();
-        // A second difference of three angles is computed to about 4 ulp of the largest (at
-        // least of 1 deg): anything smaller is float rounding, not the encoder's.
-        let largest = deg.iter().fold(1.0f64, |m, a| m.max(a.abs()));
-        Ok(resolution(&deg, 8.0 * f64::EPSILON * largest))
+        Ok(encoder_step(&deg))
     }
 
     fn main_schema(&self, input: &Schema) -> SchemaRef {
