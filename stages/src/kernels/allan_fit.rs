@@ -38,6 +38,16 @@
 //!   quantisation dominates to ~600 s). Everything is re-estimated every iteration, jointly with
 //!   the weights, so those points still pin down `Q` but cannot bend `A_-1`. The gate keeps the
 //!   white-counter case floor-free (`f = 0` in all white Monte Carlo runs).
+//! * **The floor of the errors and the quality.** The weights' variances are guarded (below),
+//!   which can hide a counter's pattern from the floor's gate: on a 5 h rate-biased record
+//!   with Q held, departures of 4 to 8 % at 64-256 s are under 2 guarded sigmas but 2 to 4
+//!   honest ones. The covariance behind the errors and the quality therefore takes the floor
+//!   the same gate gives on the honest variances, its `f` solving
+//!   `sum_D r_i^2 / (V_i + f^2 q_i^2) = |D| - p` (Paule-Mandel; `p = 1` when `A_-2` is
+//!   estimated), which spends one of the quality's degrees of freedom. The weights keep their
+//!   own floor, so the estimate does not change. On 48 five-hour records N's sigma went from
+//!   6.8 % (with a third of the channels called poor and widened by their Birge ratio, 11 %
+//!   on average) to 7.0 %, its scatter being 7.1 %.
 //! * **Significance gate** (`FitOptions::min_z_extra`, default 2): B, K, R terms below 2 sandwich
 //!   sigmas are dropped and the fit redone; a truly absent term otherwise biases `N` low through
 //!   the non-negativity clamp. `min_z_extra = 0` is the plain exact NNLS.
@@ -56,7 +66,7 @@ use std::sync::{Arc, Mutex, PoisonError};
 
 use nalgebra::{DMatrix, DVector};
 
-use crate::kernels::fit_quality::{FitQuality, generalised_chi2};
+use crate::kernels::fit_quality::{FitQuality, chi2_sf, generalised_chi2};
 
 /// Exponents of tau for the five model terms `A_-2 .. A_2`.
 pub const POWERS: [i32; 5] = [-2, -1, 0, 1, 2];
@@ -153,6 +163,10 @@ pub struct AllanFit {
     /// Pooled quantisation floor fraction `f` (see module docs; with `Floor::Auto` single points
     /// of the quantisation-dominated set may carry more, their own excess misfit).
     pub floor: f64,
+    /// Pooled floor fraction of the errors' covariance and the quality: the Auto floor's gate
+    /// on the honest (unguarded) variances (see module docs). When it is above `floor` it was
+    /// estimated from the residuals and spent one of the quality's degrees of freedom.
+    pub error_floor: f64,
     /// Number of Allan points inside the tau range.
     pub n_points: usize,
     /// Tau range actually used (smallest, largest fitted tau).
@@ -802,6 +816,60 @@ fn floor_variances(
     (f, extra)
 }
 
+/// The Auto floor's pooled fraction `f` under the points' honest variances `v` (no EDF cap),
+/// for the errors and the quality (see `fit_allan_cached`); 0 when its gate does not open.
+/// When it opens, `f` makes the misfit of the quantisation-dominated set `D` its expectation,
+/// `sum_D r_i^2 / (V_i + f^2 q_i^2) = |D| - p` (`p = 1` when `A_-2` is estimated; the
+/// Paule-Mandel estimator of a between-point variance), solved by bisection: the moment
+/// estimator `sum (r^2 - V) / q^2` is swamped by the long-tau points of `D`, whose variance is
+/// large and whose `q` is small, and can come out negative beside a 4-sigma point at 64 s.
+fn honest_floor(
+    mode: Floor,
+    coeffs: &[f64; 5],
+    taus: &[f64],
+    y: &[f64],
+    v: &[f64],
+    q_estimated: bool,
+) -> f64 {
+    match mode {
+        Floor::Off => return 0.0,
+        Floor::Fixed(f) => return f,
+        Floor::Auto => {}
+    }
+    if coeffs[0] <= 0.0 {
+        return 0.0;
+    }
+    let d: Vec<(f64, f64, f64)> = taus
+        .iter()
+        .enumerate()
+        .filter_map(|(i, &t)| {
+            let (mu, q) = (model_avar(coeffs, t), coeffs[0] / (t * t));
+            (q >= 0.5 * mu && v[i] > 0.0).then(|| ((y[i] - mu).powi(2), v[i], q * q))
+        })
+        .collect();
+    let free = d.len().saturating_sub(usize::from(q_estimated)) as f64;
+    let nd = d.len() as f64;
+    let misfit = |f2: f64| d.iter().map(|&(r2, v, q2)| r2 / (v + f2 * q2)).sum::<f64>();
+    if d.len() < 2 || free < 1.0 || misfit(0.0) <= nd + 3.0 * (2.0 * nd).sqrt() {
+        return 0.0;
+    }
+    // The misfit falls monotonically in f^2; at f = 1 (a departure the size of the
+    // quantisation term) it is below any |D| for the departures a counter makes.
+    let (mut lo, mut hi) = (0.0, 1.0);
+    while misfit(hi) > free && hi < 1e6 {
+        hi *= 4.0;
+    }
+    for _ in 0..100 {
+        let mid = 0.5 * (lo + hi);
+        if misfit(mid) > free {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    (0.5 * (lo + hi)).sqrt()
+}
+
 /// Statistical variance of each point under the model, bounded below (see comment).
 fn stat_vars(spec: &SpectralCov, coeffs: &[f64; 5], taus: &[f64], y: &[f64]) -> Vec<f64> {
     let v = spec.var_diag(coeffs);
@@ -1025,9 +1093,29 @@ pub fn fit_allan_cached(
     loop {
         let cv = iterate_fit(spec, &t, &y, &start, &allowed, opts)?;
         iterations += cv.iterations;
+        // The weights' variances are capped at EDF 4N/m, which hides a counter's pattern at
+        // the quantisation-dominated points from the floor's gate: on a 5 h rate-biased record
+        // with Q held, departures of 4 to 8 % at 64-256 s are under 2 capped sigmas but 2 to 4
+        // honest ones, and the quality, which uses the honest covariance, called the fit poor
+        // (p < 1e-7 on a third of the channels). The errors and the quality take the floor
+        // the honest variances give (pooled, one parameter); the weights keep theirs, so the
+        // estimate is the same.
+        let honest = spec.var_diag(&cv.sol.coeffs);
+        let q_estimated = opts.fixed[0].is_none();
+        let f_err = honest_floor(
+            opts.quantisation_floor,
+            &cv.sol.coeffs,
+            &t,
+            &y,
+            &honest,
+            q_estimated,
+        );
+        let err_extra: Vec<f64> = (0..n)
+            .map(|i| cv.extra[i].max((f_err * cv.sol.coeffs[0] / (t[i] * t[i])).powi(2)))
+            .collect();
         let mut ctot = spec.cov_full(&cv.sol.coeffs);
         for i in 0..n {
-            ctot[(i, i)] += cv.extra[i];
+            ctot[(i, i)] += err_extra[i];
         }
         let sandwich = |terms: &[bool; 5]| -> Option<(DMatrix<f64>, Vec<usize>)> {
             let (bm, cols) = estimator_map(&t, &cv.w, terms)?;
@@ -1085,7 +1173,7 @@ pub fn fit_allan_cached(
         for i in 0..n {
             let mu = model_avar(&cv.sol.coeffs, t[i]);
             let lo = mu * mu / n_samples as f64;
-            ctot[(i, i)] = ctot[(i, i)].max(lo + cv.extra[i]);
+            ctot[(i, i)] = ctot[(i, i)].max(lo + err_extra[i]);
         }
         let known: [f64; 5] = std::array::from_fn(|j| {
             if opts.fixed[j].is_some() {
@@ -1095,13 +1183,35 @@ pub fn fit_allan_cached(
             }
         });
         let fixed_part: Vec<f64> = t.iter().map(|&ti| model_avar(&known, ti)).collect();
-        let quality = generalised_chi2(
+        // A held Q is a counter's (or a known white noise): the Gaussian white-PM model
+        // correlates the quantisation parts of neighbouring octaves through their shared
+        // squared samples (0.4 to 0.5), but a counter's departures at different octaves live
+        // on disjoint harmonics of its fraction per sample and are uncorrelated, so against
+        // that model an alternating departure scores as a gross misfit. The quality keeps the
+        // quantisation part's variance and drops its correlations.
+        if let Some(a2) = opts.fixed[0].filter(|&a2| a2 > 0.0) {
+            let cq = spec.cov_full(&[a2, 0.0, 0.0, 0.0, 0.0]);
+            for i in 0..n {
+                for k in (0..n).filter(|&k| k != i) {
+                    ctot[(i, k)] -= cq[(i, k)];
+                }
+            }
+        }
+        let mut quality = generalised_chi2(
             &ctot,
             &t,
             &y,
             &fixed_part,
             &estimated(&cv.sol.active, &opts.fixed),
         );
+        // A floor the gate opened on these residuals spent one degree of freedom.
+        if opts.quantisation_floor == Floor::Auto
+            && f_err > cv.floor
+            && let Some(q) = quality.as_mut()
+        {
+            q.dof = q.dof.saturating_sub(1);
+            q.p_value = chi2_sf(q.chi2, q.dof);
+        }
         return Ok(AllanFit {
             coeffs: cv.sol.coeffs,
             cov,
@@ -1114,6 +1224,7 @@ pub fn fit_allan_cached(
             iterations,
             converged: cv.done,
             floor: cv.floor,
+            error_floor: f_err.max(cv.floor),
             n_points: n,
             tau_used: (
                 t.iter().copied().fold(f64::INFINITY, f64::min),
@@ -1575,6 +1686,7 @@ mod tests {
                             .iter()
                             .filter(|&&x| x)
                             .count()
+                        - usize::from(fit.error_floor > fit.floor)
                 );
                 q.p_value
             })
@@ -1757,6 +1869,138 @@ mod tests {
         };
         let st = run_mc(300..320, 0.00033, COUNTER, &opts);
         check_mc(&st, false, Some(1.0 / 12f64.sqrt()));
+    }
+
+    /// A steady counter at a fraction of a pulse per second drawn afresh per record, its
+    /// increments scrambled by the ARW only (0.02 pulse per second: a steady table, a gyro
+    /// along the rotation axis), by nothing, or by 0.1: the departures at the fitted taus are a
+    /// pattern that differs between records. Q held, fit from 64 s. Measured over 400 records
+    /// (scramble 0 / 0.02 / 0.1): N bias -25 / -1.1 / -0.9 %, scatter 41 / 12 / 6.5 %, sigma
+    /// over scatter 1.04 / 1.03 / 1.05, 1-sigma coverage 72 / 73 / 72 %, no poor fit.
+    fn steady_counter_mc(seeds: std::ops::Range<u64>, rw: f64) -> (McStats, Vec<f64>) {
+        let opts = FitOptions {
+            terms: [true, true, true, false, false],
+            tau_min: 64.0,
+            fixed: [Some(3.0 / 12.0), None, None, None, None],
+            ..FitOptions::default()
+        };
+        let n = 18_000;
+        let arw = 0.00033;
+        let (mut nh, mut ne, mut p) = (vec![], vec![], vec![]);
+        for seed in seeds {
+            let c = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed).random::<f64>();
+            let quant = Quant::Counter { s: 1.0, c, rw };
+            let y = simulate(seed, n, arw, quant);
+            let (taus, ms, av) = allan_of(&y, 1.0);
+            let fit = fit_allan(&taus, &ms, &av, n, 1.0, &opts).unwrap();
+            let nt = noise_terms(&fit, 1.0);
+            nh.push(nt.n);
+            ne.push(nt.n_err);
+            p.push(fit.quality.map_or(f64::NAN, |q| q.p_value));
+        }
+        let k = nh.len() as f64;
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+        let mn = mean(&nh);
+        let sd = (nh.iter().map(|v| (v - mn).powi(2)).sum::<f64>() / (k - 1.0)).sqrt();
+        let cov = |z: f64| {
+            nh.iter()
+                .zip(&ne)
+                .filter(|(h, e)| (*h - arw).abs() <= z * **e)
+                .count() as f64
+                / k
+        };
+        let st = McStats {
+            runs: nh.len(),
+            bias: (mn - arw) / arw,
+            se: sd / k.sqrt() / arw,
+            scatter: sd / arw,
+            coverage3: cov(3.0),
+            coverage1: cov(1.0),
+            sigma_ratio: mean(&ne) / sd,
+            q_mean: 1.0 / 12f64.sqrt(),
+            floor_mean: 0.0,
+            converged: 1.0,
+        };
+        let (below, mean_p) = p_summary(&p);
+        eprintln!(
+            "steady counter, random fraction, scramble {rw}: {st:?}; p < 0.05 {below:.3}, mean p {mean_p:.3}, poor {}",
+            p.iter().filter(|&&v| v < 0.0033).count()
+        );
+        (st, p)
+    }
+
+    #[test]
+    #[ignore = "Monte Carlo, 400 seeds: run with --release -- --ignored"]
+    fn steady_counter_at_random_fractions_is_covered() {
+        // 1-sigma coverage within 3 binomial sigmas of 68.3 % (400 records: +-7 %); poor fits
+        // (p < 0.0033) no more often than chance allows (1.3 expected, 6 is 3 sigma).
+        for rw in [0.0, 0.02, 0.1] {
+            let (st, p) = steady_counter_mc(9000..9400, rw);
+            let poor = p.iter().filter(|&&v| v < 0.0033).count();
+            assert!(st.coverage3 >= 0.98, "{rw}: {st:?}");
+            assert!((0.8..=1.3).contains(&st.sigma_ratio), "{rw}: {st:?}");
+            assert!((st.coverage1 - 0.683).abs() <= 0.07, "{rw}: {st:?}");
+            assert!(poor <= 6, "{rw}: {poor} poor");
+            if rw > 0.0 {
+                assert!(st.bias.abs() <= 2.0 * st.se + 0.02, "{rw}: {st:?}");
+            } else {
+                // Unscrambled, N is 25 % low on average, with a 40 % scatter that its sigma
+                // reports: the bias is well inside the one record's uncertainty.
+                assert!(st.bias.abs() <= 0.75 * st.scatter, "{rw}: {st:?}");
+            }
+        }
+    }
+
+    /// The honest floor solves `sum_D r^2 / (V + f^2 q^2) = |D| - p` exactly: residuals
+    /// built as `sqrt(V + f0^2 q^2)` return `f0`, with Q held (p = 0) and estimated (p = 1, so
+    /// `f` is larger), and the gate stays shut for residuals at their variance.
+    #[test]
+    fn the_honest_floor_is_the_paule_mandel_solution() {
+        let coeffs = [0.25, 1e-4, 0.0, 0.0, 0.0];
+        let taus = [64.0, 128.0, 256.0, 512.0, 1024.0];
+        let v: Vec<f64> = taus
+            .iter()
+            .map(|&t| (0.02 * model_avar(&coeffs, t)).powi(2))
+            .collect();
+        let f0: f64 = 0.06;
+        let q: Vec<f64> = taus.iter().map(|&t| coeffs[0] / (t * t)).collect();
+        let d: Vec<usize> = (0..5)
+            .filter(|&i| q[i] >= 0.5 * model_avar(&coeffs, taus[i]))
+            .collect();
+        assert!(d.len() >= 3, "{d:?}");
+        let y: Vec<f64> = (0..5)
+            .map(|i| {
+                let sign = if i % 2 == 0 { 1.0 } else { -1.0 };
+                model_avar(&coeffs, taus[i]) + sign * (v[i] + (f0 * q[i]).powi(2)).sqrt()
+            })
+            .collect();
+        let held = honest_floor(Floor::Auto, &coeffs, &taus, &y, &v, false);
+        assert!((held - f0).abs() < 1e-9, "{held}");
+        let free = honest_floor(Floor::Auto, &coeffs, &taus, &y, &v, true);
+        let k = d.len() as f64;
+        let misfit = |f: f64| {
+            d.iter()
+                .map(|&i| {
+                    (y[i] - model_avar(&coeffs, taus[i])).powi(2) / (v[i] + (f * q[i]).powi(2))
+                })
+                .sum::<f64>()
+        };
+        assert!(
+            free > held && (misfit(free) - (k - 1.0)).abs() < 1e-9,
+            "{free}"
+        );
+        let at_variance: Vec<f64> = (0..5)
+            .map(|i| model_avar(&coeffs, taus[i]) + v[i].sqrt())
+            .collect();
+        assert_eq!(
+            honest_floor(Floor::Auto, &coeffs, &taus, &at_variance, &v, false),
+            0.0
+        );
+        assert_eq!(honest_floor(Floor::Off, &coeffs, &taus, &y, &v, false), 0.0);
+        assert_eq!(
+            honest_floor(Floor::Fixed(0.3), &coeffs, &taus, &y, &v, false),
+            0.3
+        );
     }
 
     type Case<'a> = (&'a str, f64, Quant, &'a FitOptions, Option<f64>, bool);

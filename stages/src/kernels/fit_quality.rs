@@ -19,12 +19,18 @@
 //! selected by the data and `C` is evaluated at the fitted model, so the distribution is only
 //! approximately `chi2(n - p)`; the tests show by simulation that the p-value is close to
 //! uniform on data that follow the model (over 400 five-hour records of white angle noise and
-//! ARW, 4.3 to 5.5 % of the p-values fall below 0.05, the binomial band being 5 +- 3.3 %).
+//! ARW, 4.0 to 5.0 % of the p-values fall below 0.05, the binomial band being 5 +- 3.3 %).
 //! When the fit's automatic quantisation floor is active (a counter's deterministic pattern at
 //! the quantisation-dominated taus), those points carry their own excess misfit as model
 //! error, so the chi-square tests the rest of the model and is small on counter data (mean p
 //! 0.95 to 0.99 over 400 records): the quality flags what the model cannot absorb, not the
-//! counter's known pattern.
+//! counter's known pattern. With the quantisation held (a counter's pulse weight), the
+//! caller also drops the quantisation part's correlations between points (the Gaussian
+//! white-PM model correlates neighbouring octaves by 0.4 to 0.5 through their shared squared
+//! samples; a counter's departures at different octaves live on disjoint harmonics of its
+//! fraction of a pulse per sample and are uncorrelated) and gives the pattern its pooled
+//! floor (see `allan_fit`): on 48 five-hour rate-biased records none is then poor, where a
+//! third of the channels were (p down to 1e-10).
 
 use nalgebra::{DMatrix, DVector};
 use statrs::distribution::{ChiSquared, ContinuousCDF};

@@ -418,6 +418,7 @@ mod tests {
             iterations: 3,
             converged: true,
             floor: 0.0,
+            error_floor: 0.0,
             n_points: 5,
             tau_used: (1.0, 100.0),
             weighting: crate::kernels::allan_fit::Weighting::ModelEdf,

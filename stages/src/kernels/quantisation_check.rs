@@ -43,7 +43,35 @@
 //! rate-biased N by several %). White angle noise above `sigma = w sqrt(0.406 / 12) = 0.18 w`
 //! is caught (0.18 arcsec for 1 arcsec pulses); less is not, and goes into N when Q is held.
 
+//!
+//! # The second test: all octaves alike
+//! Below the allowance a counter and white angle noise can still be told apart by how the
+//! ratios vary between octaves. Over the unknown fraction `c`, a counter's departures
+//! `d_m = 2 (4 G_m - G_2m) - 1` at different octaves are uncorrelated with mean 0: written with
+//! `g(x) = 1/6 - sum_n cos(2 pi n x) / (pi^2 n^2)`, `d_m` holds only the harmonics `n m c` with
+//! `n` odd (the even ones cancel between `G_m` and `G_2m`), and those of different octaves are
+//! disjoint. So the departures alternate, while white noise raises every one by the same `p`.
+//! The second test is a one-sided t-test of the mean departure against the spread of the
+//! departures themselves (and never a smaller scatter than the statistical `sd(rho)`):
+//!
+//! `rho - 1 > t_{K-1}(1 - ALIKE_LEVEL) max(s / sqrt(K), sd(rho))`,  `K >= 3`,
+//!
+//! `s` the sample standard deviation of the `K` ratios. Its level is 1 %, looser than the
+//! first test's, because a miss is a confident wrong N and a false alarm only fits Q. On 120
+//! two-hour counters at fractions spread over [0, 1) without jitter (`jitter_monte_carlo`)
+//! the two tests fired on 2; with 0.2 arcsec of white angle noise on 1 arcsec pulses (a mean
+//! ratio of 1.48, under the first test's limit) the second caught 60 of 60, where the first
+//! caught 9 and N was 69 % high. A counter at a fraction close to 1/3 (every ratio 4/3) is
+//! taken for white noise: at these taus the two are then indistinguishable. On the
+//! randomized study's table-jitter records (0.4 arcsec jitter on 1.2 arcsec pulses) it caught
+//! ratios of 1.25 to 1.35 that alternate by //! less than 0.1, which the first test's limit of 1.48 let through.
+
+use statrs::distribution::{ContinuousCDF, StudentsT};
+
 use crate::kernels::allan_fit::{AllanFit, SpectralCache, model_avar};
+
+/// One-sided level of the second test (all octaves alike).
+pub const ALIKE_LEVEL: f64 = 0.01;
 
 /// Standard deviations of the mean ratio's statistical scatter added to the allowance: a
 /// one-sided 0.13 % level.
@@ -63,12 +91,28 @@ pub struct CounterCheck {
     pub allowance: f64,
     /// `1 + allowance + Z_TEST * ratio_std`.
     pub limit: f64,
+    /// Standard error of `ratio` from the spread of the ratios between octaves, `s / sqrt(K)`
+    /// (NaN below three points).
+    pub spread_std: f64,
+    /// The second test's limit, `1 + t max(spread_std, ratio_std)` (infinite below three points).
+    pub alike_limit: f64,
 }
 
 impl CounterCheck {
     /// True when the short taus hold more white angle noise than the counter can make.
     pub fn exceeds(&self) -> bool {
+        self.exceeds_allowance() || self.exceeds_alike()
+    }
+
+    /// The first test: more than any counter at a constant rate makes at these taus.
+    pub fn exceeds_allowance(&self) -> bool {
         self.ratio > self.limit
+    }
+
+    /// The second test: raised at every octave alike, as white noise does and a counter's
+    /// alternating departures do not.
+    pub fn exceeds_alike(&self) -> bool {
+        self.ratio > self.alike_limit
     }
 
     /// The white angle noise the short taus show, as a quantisation figure: `sqrt(ratio)` times
@@ -105,12 +149,12 @@ pub fn check_counter_quantisation(
     }
     let k = idx.len() as f64;
     let q: Vec<f64> = idx.iter().map(|&i| a2 / (taus[i] * taus[i])).collect();
-    let ratio = idx
+    let ratios: Vec<f64> = idx
         .iter()
         .zip(&q)
         .map(|(&i, &qi)| (avar[i] - (model_avar(&fit.coeffs, taus[i]) - qi)) / qi)
-        .sum::<f64>()
-        / k;
+        .collect();
+    let ratio = ratios.iter().sum::<f64>() / k;
     let m: Vec<usize> = idx.iter().map(|&i| ms[i]).collect();
     let c = cache.get(&m, n_samples, tau0).cov_full(&fit.coeffs);
     let mut var = 0.0;
@@ -126,6 +170,15 @@ pub fn check_counter_quantisation(
         tested.iter().copied().fold(0.0, f64::max),
     );
     let allowance = counter_allowance(&m);
+    let (spread_std, alike_limit) = if idx.len() >= 3 {
+        let s2 = ratios.iter().map(|r| (r - ratio).powi(2)).sum::<f64>() / (k - 1.0);
+        let se = (s2 / k).sqrt();
+        let t = StudentsT::new(0.0, 1.0, k - 1.0)
+            .map_or(f64::INFINITY, |d| d.inverse_cdf(1.0 - ALIKE_LEVEL));
+        (se, 1.0 + t * se.max(ratio_std))
+    } else {
+        (f64::NAN, f64::INFINITY)
+    };
     Some(CounterCheck {
         tau_range,
         n_points: idx.len(),
@@ -133,6 +186,8 @@ pub fn check_counter_quantisation(
         ratio_std,
         allowance,
         limit: 1.0 + allowance + Z_TEST * ratio_std,
+        spread_std,
+        alike_limit,
     })
 }
 

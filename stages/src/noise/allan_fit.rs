@@ -13,9 +13,12 @@
 //!   1), so its 1-sigma errors grow by the Birge ratio `sqrt(chi2/dof)`.
 //! * **Held quantisation tested.** With `quantisation = "pulse_weight"` (or a given Q) the fit
 //!   holds `A_-2`; the Allan points below the fit range where the quantisation dominates are
-//!   then compared with it (`kernels::quantisation_check`: one-sided, mean ratio above the
-//!   largest a constant-rate counter makes there, 1.41 for the octaves 1-32 s, plus 3 sigma). When they hold more white angle noise than a counter can make (turntable
-//!   jitter, methods.md 12.11), Q is fitted instead on the same taus, the channel's
+//!   then compared with it (`kernels::quantisation_check`, two one-sided tests: the mean
+//!   ratio above the largest a constant-rate counter makes there, 1.41 for the octaves 1-32 s,
+//!   plus 3 sigma; or raised alike at every octave, a 1 % t-test against the ratios' own
+//!   spread, since a counter's departures alternate between octaves). When they hold more
+//!   white angle noise than a counter makes (turntable jitter, methods.md 12.11), Q is
+//!   fitted instead on the same taus, the channel's
 //!   `quantisation_source` says `estimated`, a warning gives the measured against the counter's
 //!   Q, and N and its uncertainty are those of the free fit.
 //! * **Lost samples.** With the `gaps` table as second input, the white-rate part the gaps add
@@ -43,7 +46,9 @@ use crate::kernels::allan_fit::{
 };
 use crate::kernels::fit_quality::FitQuality;
 use crate::kernels::lost_samples::{UNIFORM_STEP, remove_white_rate_part};
-use crate::kernels::quantisation_check::{CounterCheck, Z_TEST, check_counter_quantisation};
+use crate::kernels::quantisation_check::{
+    ALIKE_LEVEL, CounterCheck, Z_TEST, check_counter_quantisation,
+};
 use crate::units::{Kind, Unit, factor};
 
 const TERM_NAMES: [&str; 5] = ["Q", "N", "B", "K", "R"];
@@ -598,13 +603,25 @@ impl AllanFitStage {
                 };
                 let mut free = options.clone();
                 free.fixed[0] = None;
+                let why = if c.exceeds_allowance() {
+                    format!(
+                        "beyond the {:.2} a counter at a constant rate can reach there, plus {Z_TEST} sigma ({:.2})",
+                        1.0 + c.allowance,
+                        c.limit,
+                    )
+                } else {
+                    format!(
+                        "and alike at every octave (mean ratio beyond {:.2}, {:.0} % one-sided, from their spread: standard error {:.3}), where a counter's departures alternate between octaves",
+                        c.alike_limit,
+                        100.0 * ALIKE_LEVEL,
+                        c.spread_std,
+                    )
+                };
                 let what = format!(
-                    "channel `{name}`: the Allan variance at tau {} s is {:.2} times {held} (measured Q {:.3} arcsec), beyond the {:.2} a counter at a constant rate can reach there, plus {Z_TEST} sigma ({:.2}): more white angle noise than the counter makes (turntable jitter?)",
+                    "channel `{name}`: the Allan variance at tau {} s is {:.2} times {held} (measured Q {:.3} arcsec), {why}: more white angle noise than the counter makes (turntable jitter?)",
                     fmt_range(c.tau_range),
                     c.ratio,
                     c.measured_q(q),
-                    1.0 + c.allowance,
-                    c.limit,
                 );
                 match fit_with(&free) {
                     Ok(f) => {
@@ -843,9 +860,12 @@ impl Stage for AllanFitStage {
         let passed: Vec<String> = results
             .iter()
             .filter_map(|r| {
-                r.check
-                    .filter(|c| !c.exceeds())
-                    .map(|c| format!("`{}` {:.2} (limit {:.2})", r.name, c.ratio, c.limit))
+                r.check.filter(|c| !c.exceeds()).map(|c| {
+                    format!(
+                        "`{}` {:.2} (limit {:.2}, alike {:.2})",
+                        r.name, c.ratio, c.limit, c.alike_limit
+                    )
+                })
             })
             .collect();
         if !passed.is_empty() {
