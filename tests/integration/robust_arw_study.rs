@@ -318,9 +318,13 @@ fn randomized_recordings_are_covered_by_their_uncertainty() {
             fit.f64_values("N").unwrap(),
             fit.f64_values("N_err").unwrap(),
         );
-        // The figure's own stage must say so when it cannot be trusted.
-        let warned = out.warnings.iter().any(|w| w.starts_with("fit:"));
+        // The figure's own stage must say so, about that channel, when it cannot be trusted.
+        let channels = ["`gyro_x`", "`gyro_y`", "`gyro_z`"];
         for g in 0..3 {
+            let warned = out
+                .warnings
+                .iter()
+                .any(|w| w.starts_with("fit:") && w.contains(channels[g]));
             let z = (n[g] - c.arw) / err[g];
             let inside = z.abs() <= 3.0;
             for class in c.classes().into_iter().chain(["all".to_owned()]) {
@@ -336,7 +340,7 @@ fn randomized_recordings_are_covered_by_their_uncertainty() {
                 let said: Vec<&str> = out
                     .warnings
                     .iter()
-                    .filter(|w| w.starts_with("fit:"))
+                    .filter(|w| w.starts_with("fit:") && w.contains(channels[g]))
                     .map(String::as_str)
                     .collect();
                 failures.push(format!(

@@ -24,7 +24,9 @@
 //! * **Lost samples.** With the `gaps` table as second input, the white-rate part the gaps add
 //!   (`kernels::lost_samples`: one uncancelled counter step per gap) is removed from `A_-1`
 //!   (`lost_samples = "remove"`) or only reported and added in quadrature to N's uncertainty
-//!   (`"report"`).
+//!   (`"report"`). When what is left of `N^2` is within 3 of its standard deviations from 0
+//!   (the gaps' part is most of `N_measured`), a warning says that `N +- N_err` is a
+//!   linearisation and gives the interval of N that `N^2`'s 3-sigma interval maps to.
 
 use std::collections::HashMap;
 use std::sync::Arc;
@@ -704,6 +706,9 @@ impl AllanFitStage {
                 gap = Some((n_measured.n, n_gap, n_gap_err));
                 if self.lost_samples == LostSamples::Remove {
                     fit = remove_white_rate_part(&fit, part, part_std * part_std);
+                    if let Some(w) = weak_remainder(name, &fit, n_measured.n, n_gap, to_deg_h) {
+                        warnings.push(w);
+                    }
                 }
             }
         }
@@ -723,6 +728,47 @@ impl AllanFitStage {
             warnings,
         })
     }
+}
+
+/// Standard deviations of `N^2` from zero below which what is left of N after removing the
+/// gaps' part is a weak figure (see [`weak_remainder`]).
+const WEAK_REMAINDER_Z: f64 = 3.0;
+
+/// A warning when the `N^2` left after removing the gaps' part is within
+/// [`WEAK_REMAINDER_Z`] of its standard deviations from zero. N is then the square root of a
+/// small difference of two large figures: `N +- N_err` (the linearised error of the square
+/// root) understates how far down it can be, so the warning gives the interval of N that the
+/// 3-sigma interval of `N^2` maps to. (On the randomized study a record with 2.6 arcsec pulses
+/// and 60 lost rows per hour had 81 % of `N_measured` in the gaps' part and N 3.3 linearised
+/// sigmas above the truth, inside this interval.)
+pub(crate) fn weak_remainder(
+    name: &str,
+    fit: &AllanFit,
+    n_measured: f64,
+    n_gap: f64,
+    to_deg_h: f64,
+) -> Option<String> {
+    let a = fit.coeffs[1];
+    let var = if fit.active[1] {
+        fit.cov[1][1]
+    } else {
+        fit.free_var[1]
+    };
+    let sd = var.max(0.0).sqrt();
+    if sd.is_nan() || sd <= 0.0 || a > WEAK_REMAINDER_Z * sd {
+        return None;
+    }
+    // N = sqrt(A_-1) / 60 with A_-1 in (deg/h)^2 s.
+    let n_of = |x: f64| (x.max(0.0) * to_deg_h * to_deg_h).sqrt() / 60.0;
+    Some(format!(
+        "channel `{name}`: N = {:.3e} deg/sqrt(h) is what is left of N_measured = {:.3e} after the lost samples' part N_gap = {:.3e} is removed, and N^2 is only {:.1} of its standard deviations from 0: its +- N_err is a linearisation that understates how far down N can be; at 3 sigma N lies in [{:.3e}, {:.3e}] deg/sqrt(h)",
+        n_of(a),
+        n_measured,
+        n_gap,
+        a / sd,
+        n_of(a - 3.0 * sd),
+        n_of(a + 3.0 * sd),
+    ))
 }
 
 /// A tau range for messages: `lo-hi`, or one tau.

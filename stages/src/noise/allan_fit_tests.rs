@@ -779,3 +779,57 @@ fn string_at(t: &Table, c: &str, row: usize) -> String {
         .value(row)
         .to_owned()
 }
+
+/// What is left of N after removing a gaps' part close to all of it is flagged with the
+/// interval of N that N^2's 3-sigma interval maps to, and that interval holds the truth;
+/// a small part removed says nothing.
+#[test]
+fn a_weak_remainder_after_the_gaps_part_is_flagged_with_its_interval() {
+    // 5 h of 1-s points: Q and N exactly on the model, N = 0.0003 deg/sqrt(h) (A_-1 in
+    // (deg/h)^2 s = (60 N)^2).
+    let n_true = 0.0003_f64;
+    let a1 = (60.0 * n_true).powi(2);
+    let a1_meas = 9.0 * a1;
+    let taus: Vec<f64> = (6..=10).map(|k| f64::from(1 << k)).collect();
+    let ms: Vec<usize> = taus.iter().map(|&t| t as usize).collect();
+    let avar: Vec<f64> = taus.iter().map(|&t| 0.25 / (t * t) + a1_meas / t).collect();
+    let opts = FitOptions {
+        terms: [true, true, false, false, false],
+        fixed: [Some(0.25), None, None, None, None],
+        ..FitOptions::default()
+    };
+    let fit = fit_allan_cached(
+        &SpectralCache::default(),
+        &taus,
+        &ms,
+        &avar,
+        18_000,
+        1.0,
+        &opts,
+    )
+    .unwrap();
+    let n_of = |a: f64| a.sqrt() / 60.0;
+    // The gaps' part: all but the truth, known to 10 % of the measured A_-1.
+    let part = a1_meas - a1;
+    let part_var = (0.1 * a1_meas).powi(2);
+    let left = crate::kernels::lost_samples::remove_white_rate_part(&fit, part, part_var);
+    let w = super::allan_fit::weak_remainder("g", &left, n_of(a1_meas), n_of(part), 1.0)
+        .expect("a weak remainder is flagged");
+    assert!(
+        w.contains("channel `g`") && w.contains("at 3 sigma N lies in"),
+        "{w}"
+    );
+    let sd = left.cov[1][1].sqrt();
+    let (lo, hi) = (
+        n_of((left.coeffs[1] - 3.0 * sd).max(0.0)),
+        n_of(left.coeffs[1] + 3.0 * sd),
+    );
+    assert!(lo <= n_true && n_true <= hi, "{lo} {hi}");
+    // A part of 10 % of the measured A_-1, known well, leaves a strong figure.
+    let left =
+        crate::kernels::lost_samples::remove_white_rate_part(&fit, 0.1 * a1_meas, 1e-6 * part_var);
+    assert_eq!(
+        super::allan_fit::weak_remainder("g", &left, 0.0, 0.0, 1.0),
+        None
+    );
+}
