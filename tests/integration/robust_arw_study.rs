@@ -395,3 +395,49 @@ fn randomized_recordings_are_covered_by_their_uncertainty() {
         total.unwarned_outside
     );
 }
+
+/// The study's worst case before the jitter's part of the lost-row steps was counted (seed
+/// 1085: 1.75 arcsec of table jitter, 34 lost rows per hour, 0.56 to 2.2 arcsec pulses, at
+/// speed from the first row): N was 5 times the truth, 4.8 sigma. Each channel now says that
+/// its gap steps carry the jitter, and N is inside its 3 sigma.
+#[test]
+fn table_jitter_with_lost_rows_is_covered() {
+    let mut rng = ChaCha8Rng::seed_from_u64(17);
+    let c = (0..100u64)
+        .flat_map(|i| {
+            [
+                Condition::draw(&mut rng, true, 1000 + i),
+                Condition::draw(&mut rng, false, 5000 + i),
+            ]
+        })
+        .find(|c| c.seed == 1085)
+        .expect("seed 1085 is drawn");
+    assert!(c.jitter_arcsec > 1.0 && c.gaps_per_hour > 10.0, "{c:?}");
+    let out = try_run(&c).expect("the run");
+    let fit = &out
+        .results
+        .iter()
+        .find(|(n, _)| n == "fit")
+        .expect("fit result")
+        .1;
+    let (n, err) = (
+        fit.f64_values("N").unwrap(),
+        fit.f64_values("N_err").unwrap(),
+    );
+    for (g, channel) in ["`gyro_x`", "`gyro_y`", "`gyro_z`"].iter().enumerate() {
+        assert!(
+            out.warnings
+                .iter()
+                .any(|w| w.contains(channel) && w.contains("lost rows also leaves")),
+            "{channel}: {:?}",
+            out.warnings
+        );
+        assert!(
+            (n[g] - c.arw).abs() <= 3.0 * err[g],
+            "{channel}: N {} +- {}, truth {}",
+            n[g],
+            err[g],
+            c.arw
+        );
+    }
+}

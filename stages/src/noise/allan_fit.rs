@@ -24,7 +24,11 @@
 //! * **Lost samples.** With the `gaps` table as second input, the white-rate part the gaps add
 //!   (`kernels::lost_samples`: one uncancelled counter step per gap) is removed from `A_-1`
 //!   (`lost_samples = "remove"`) or only reported and added in quadrature to N's uncertainty
-//!   (`"report"`). When what is left of `N^2` is within 3 of its standard deviations from 0
+//!   (`"report"`). When the quantisation test found white angle noise beyond the counter's
+//!   (Q fitted), every reading carries it and each gap also leaves the difference of two of
+//!   them: `sigma_x^2 +- sigma_x^2 / sqrt(3)` per gap, `sigma_x^2 = Q_fit^2 - Q_counter^2`
+//!   (anywhere from 0 to `2 sigma_x^2`, as the noise's correlation from row to row decides),
+//!   with a warning. When what is left of `N^2` is within 3 of its standard deviations from 0
 //!   (the gaps' part is most of `N_measured`), a warning says that `N +- N_err` is a
 //!   linearisation and gives the interval of N that `N^2`'s 3-sigma interval maps to.
 
@@ -694,8 +698,27 @@ impl AllanFitStage {
                 }
                 // A_gap = w^2 sum E[s^2] / T in (deg/h)^2 s (arcsec^2/s), then in fit units.
                 let s2 = to_deg_h * to_deg_h;
-                let part = w * w * steps.sum / steps.duration_s / s2;
-                let part_std = w * w * steps.sum_std / steps.duration_s / s2;
+                let mut part = w * w * steps.sum / steps.duration_s / s2;
+                let mut part_std = w * w * steps.sum_std / steps.duration_s / s2;
+                // White angle noise beyond the counter's (the quantisation test fired and Q
+                // was fitted: table jitter) is an error of every reading too, and a lost row
+                // leaves the difference of two of them, sigma_x^2 (e_b - e_a)^2 with
+                // sigma_x^2 = Q_fit^2 - Q_counter^2: 2 sigma_x^2 for errors independent from
+                // row to row, 0 for errors that a row does not change. Which, the rows do not
+                // say (jitter of 20 ms correlation sampled every 5 ms is in between), so each
+                // gap gets sigma_x^2 +- sigma_x^2 / sqrt(3), the whole interval [0, 2 sigma_x^2]
+                // as a uniform, the same for every gap. (Without it, 1.75 arcsec of jitter and
+                // 34 lost rows per hour left N 5 times the truth, 4.8 sigma.)
+                let mut extra = 0.0;
+                if let (Some(q_held), "estimated") = (q_arcsec, source) {
+                    let q_fit = noise_terms(&fit, to_deg_h).q;
+                    extra = (q_fit * q_fit - q_held * q_held).max(0.0);
+                    if extra > 0.0 {
+                        let per_gap = extra * steps.gaps as f64 / steps.duration_s / s2;
+                        part += per_gap;
+                        part_std = part_std.hypot(per_gap / 3f64.sqrt());
+                    }
+                }
                 // N = sqrt(A_-1) / 60 (deg/h, s); delta-method error of the square root.
                 let n_gap = (part * s2).sqrt() / 60.0;
                 let n_gap_err = if part > 0.0 {
@@ -704,6 +727,15 @@ impl AllanFitStage {
                     0.0
                 };
                 gap = Some((n_measured.n, n_gap, n_gap_err));
+                if extra > 0.0 {
+                    warnings.push(format!(
+                        "channel `{name}`: each of the {} lost rows also leaves the difference of two readings' white angle noise beyond the counter's ({:.3} arcsec rms): N_gap counts {:.3} arcsec^2 per gap, +- {:.3} (anywhere from 0 to twice that, as the noise's correlation from row to row decides)",
+                        steps.gaps,
+                        extra.sqrt(),
+                        extra,
+                        extra / 3f64.sqrt(),
+                    ));
+                }
                 if self.lost_samples == LostSamples::Remove {
                     fit = remove_white_rate_part(&fit, part, part_std * part_std);
                     if let Some(w) = weak_remainder(name, &fit, n_measured.n, n_gap, to_deg_h) {
