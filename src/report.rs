@@ -134,7 +134,14 @@ pub fn print_text(report: &RunReport) {
             match &f.outcome {
                 Ok(_) => outln!("== {name}: ok"),
                 Err(e) => {
+                    // What its stages said before it failed often says why.
                     outln!("== {name}: FAILED");
+                    for n in &f.notes {
+                        eprintln!("note: {name}: {n}");
+                    }
+                    for w in &f.warnings {
+                        eprintln!("warning: {name}: {w}");
+                    }
                     eprintln!("error: {name}: {e}");
                     continue;
                 }

@@ -4,6 +4,7 @@
 //! a failing file is reported and the others still complete.
 
 use std::path::{Path, PathBuf};
+use std::sync::{Mutex, PoisonError};
 
 use rayon::prelude::*;
 use serde_json::{Map, Value, json};
@@ -175,6 +176,8 @@ pub fn run(
             .par_iter()
             .zip(&dirs)
             .map(|(input, dir)| {
+                // What this file's stages said before it failed, kept for its outcome.
+                let before_failure = FailureRecorder::new(progress);
                 let one = || -> Result<(RunOutput, Map<String, Value>), String> {
                     let planned =
                         prepare(&req.pipeline, &sets_for(req, Some(input)), registry, false)
@@ -183,7 +186,7 @@ pub fn run(
                         &planned,
                         std::slice::from_ref(input),
                         &staging.path.join(dir),
-                        progress,
+                        &before_failure,
                     )
                 };
                 match one() {
@@ -206,17 +209,20 @@ pub fn run(
                     }
                     Err(e) => {
                         let _ = std::fs::remove_dir_all(staging.path.join(dir));
+                        let (warnings, notes) = before_failure.take();
                         let entry = json!({
                             "input": input.display().to_string(),
                             "status": "failed",
                             "error": e,
                             "results": {},
+                            "warnings": warnings,
+                            "notes": notes,
                         });
                         let outcome = FileOutcome {
                             input: Some(input.clone()),
                             outcome: Err(e),
-                            warnings: Vec::new(),
-                            notes: Vec::new(),
+                            warnings,
+                            notes,
                         };
                         (outcome, entry, None)
                     }
@@ -244,6 +250,43 @@ pub fn run(
         files,
         out_dir,
     })
+}
+
+/// Forwards a run's progress and keeps what its stages said before it failed: in a batch
+/// every file reports its own, next to its error.
+struct FailureRecorder<'a> {
+    inner: &'a dyn Progress,
+    said: Mutex<(Vec<String>, Vec<String>)>,
+}
+
+impl<'a> FailureRecorder<'a> {
+    fn new(inner: &'a dyn Progress) -> Self {
+        Self {
+            inner,
+            said: Mutex::new((Vec::new(), Vec::new())),
+        }
+    }
+
+    /// The warnings and notes of a failed run (empty if it did not fail in a stage).
+    fn take(&self) -> (Vec<String>, Vec<String>) {
+        std::mem::take(&mut *self.said.lock().unwrap_or_else(PoisonError::into_inner))
+    }
+}
+
+impl Progress for FailureRecorder<'_> {
+    fn stage_started(&self, stage: &str) {
+        self.inner.stage_started(stage);
+    }
+
+    fn stage_finished(&self, stage: &str, seconds: f64) {
+        self.inner.stage_finished(stage, seconds);
+    }
+
+    fn run_failed(&self, warnings: &[String], notes: &[String]) {
+        let mut said = self.said.lock().unwrap_or_else(PoisonError::into_inner);
+        said.0.extend_from_slice(warnings);
+        said.1.extend_from_slice(notes);
+    }
 }
 
 fn run_planned(

@@ -153,6 +153,57 @@ fn a_failed_run_leaves_no_results() {
     assert!(leftovers.is_empty(), "temporary files left: {leftovers:?}");
 }
 
+/// In a batch, a file that fails prints what its stages said before it failed, named by the
+/// file and ahead of its error, and keeps it in the summary; the other file completes.
+#[test]
+fn a_failed_file_of_a_batch_keeps_its_warnings() {
+    let dir = tempfile::tempdir().unwrap();
+    simulated_recording(
+        dir.path(),
+        "short.parquet",
+        &["duration_s=3", "dropped_rows=[100]"],
+    );
+    simulated_recording(dir.path(), "rec.parquet", &["duration_s=1800"]);
+    let o = sagnac(
+        dir.path(),
+        &[
+            "run",
+            &recipe(),
+            "-i",
+            "short.parquet",
+            "-i",
+            "rec.parquet",
+            "-o",
+            "out",
+        ],
+    );
+    assert_eq!(o.code, 1, "{}{}", o.stdout, o.stderr);
+    let warned = o
+        .stderr
+        .find("warning: short.parquet: gaps: 1 gaps (1 rows lost)");
+    let failed = o.stderr.find("error: short.parquet:");
+    assert!(warned.is_some() && warned < failed, "{}", o.stderr);
+    assert!(o.stdout.contains("rec.parquet: ok"), "{}", o.stdout);
+    let summary: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("out/summary.json")).unwrap(),
+    )
+    .unwrap();
+    let short = summary["files"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|f| f["status"] == "failed")
+        .expect("the failed file");
+    assert!(
+        short["warnings"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|w| w.as_str().unwrap().starts_with("gaps: 1 gaps")),
+        "{short}"
+    );
+}
+
 #[test]
 fn an_existing_directory_that_is_not_ours_is_not_replaced() {
     let dir = tempfile::tempdir().unwrap();
