@@ -1586,14 +1586,28 @@ mod tests {
     }
 
     fn run_mc(seeds: std::ops::Range<u64>, arw: f64, quant: Quant, opts: &FitOptions) -> McStats {
+        let (st, _) = run_mc_with(seeds, arw, |_| quant, opts);
+        eprintln!("N={arw} {st:?}");
+        st
+    }
+
+    /// The Monte Carlo over seeds with the quantisation drawn per seed: its statistics and the
+    /// fits' p-values.
+    fn run_mc_with(
+        seeds: std::ops::Range<u64>,
+        arw: f64,
+        quant_of: impl Fn(u64) -> Quant,
+        opts: &FitOptions,
+    ) -> (McStats, Vec<f64>) {
         let n = 18_000;
         let mut nh = vec![];
         let mut ne = vec![];
         let mut qh = vec![];
         let mut fl = vec![];
+        let mut p = vec![];
         let mut conv = 0usize;
         for seed in seeds {
-            let y = simulate(seed, n, arw, quant);
+            let y = simulate(seed, n, arw, quant_of(seed));
             let (taus, ms, av) = allan_of(&y, 1.0);
             let fit = fit_allan(&taus, &ms, &av, n, 1.0, opts).unwrap();
             assert!(fit.coeffs.iter().all(|&c| c >= 0.0));
@@ -1602,6 +1616,7 @@ mod tests {
             ne.push(nt.n_err);
             qh.push(nt.q);
             fl.push(fit.floor);
+            p.push(fit.quality.map_or(f64::NAN, |q| q.p_value));
             conv += usize::from(fit.converged);
         }
         let k = nh.len() as f64;
@@ -1627,8 +1642,7 @@ mod tests {
             floor_mean: mean(&fl),
             converged: conv as f64 / k,
         };
-        eprintln!("N={arw} {st:?}");
-        st
+        (st, p)
     }
 
     // Acceptance of a Monte Carlo run. `full`: the >= 100-seed criteria of the brief.
@@ -1884,43 +1898,12 @@ mod tests {
             fixed: [Some(3.0 / 12.0), None, None, None, None],
             ..FitOptions::default()
         };
-        let n = 18_000;
-        let arw = 0.00033;
-        let (mut nh, mut ne, mut p) = (vec![], vec![], vec![]);
-        for seed in seeds {
-            let c = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed).random::<f64>();
-            let quant = Quant::Counter { s: 1.0, c, rw };
-            let y = simulate(seed, n, arw, quant);
-            let (taus, ms, av) = allan_of(&y, 1.0);
-            let fit = fit_allan(&taus, &ms, &av, n, 1.0, &opts).unwrap();
-            let nt = noise_terms(&fit, 1.0);
-            nh.push(nt.n);
-            ne.push(nt.n_err);
-            p.push(fit.quality.map_or(f64::NAN, |q| q.p_value));
-        }
-        let k = nh.len() as f64;
-        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
-        let mn = mean(&nh);
-        let sd = (nh.iter().map(|v| (v - mn).powi(2)).sum::<f64>() / (k - 1.0)).sqrt();
-        let cov = |z: f64| {
-            nh.iter()
-                .zip(&ne)
-                .filter(|(h, e)| (*h - arw).abs() <= z * **e)
-                .count() as f64
-                / k
+        let quant_of = |seed: u64| Quant::Counter {
+            s: 1.0,
+            c: ChaCha8Rng::seed_from_u64(seed ^ 0x5eed).random::<f64>(),
+            rw,
         };
-        let st = McStats {
-            runs: nh.len(),
-            bias: (mn - arw) / arw,
-            se: sd / k.sqrt() / arw,
-            scatter: sd / arw,
-            coverage3: cov(3.0),
-            coverage1: cov(1.0),
-            sigma_ratio: mean(&ne) / sd,
-            q_mean: 1.0 / 12f64.sqrt(),
-            floor_mean: 0.0,
-            converged: 1.0,
-        };
+        let (st, p) = run_mc_with(seeds, 0.00033, quant_of, &opts);
         let (below, mean_p) = p_summary(&p);
         eprintln!(
             "steady counter, random fraction, scramble {rw}: {st:?}; p < 0.05 {below:.3}, mean p {mean_p:.3}, poor {}",
