@@ -222,6 +222,20 @@ fn with_simulated_source(recipe: &str, sim: &str) -> String {
     )
 }
 
+/// The `fit` result's `N` and `N_err` per gyro.
+fn n_and_err(out: &RunOutput) -> (Vec<f64>, Vec<f64>) {
+    let fit = &out
+        .results
+        .iter()
+        .find(|(n, _)| n == "fit")
+        .expect("fit result")
+        .1;
+    (
+        fit.f64_values("N").unwrap(),
+        fit.f64_values("N_err").unwrap(),
+    )
+}
+
 fn try_run(c: &Condition) -> Result<RunOutput, sagnac_engine::error::RunError> {
     let file = if c.rate_biased {
         "pipelines/arw_rate_biased.toml"
@@ -308,16 +322,7 @@ fn randomized_recordings_are_covered_by_their_uncertainty() {
                 continue;
             }
         };
-        let fit = &out
-            .results
-            .iter()
-            .find(|(n, _)| n == "fit")
-            .expect("fit result")
-            .1;
-        let (n, err) = (
-            fit.f64_values("N").unwrap(),
-            fit.f64_values("N_err").unwrap(),
-        );
+        let (n, err) = n_and_err(&out);
         // The figure's own stage must say so, about that channel, when it cannot be trusted.
         let channels = ["`gyro_x`", "`gyro_y`", "`gyro_z`"];
         for g in 0..3 {
@@ -414,16 +419,7 @@ fn table_jitter_with_lost_rows_is_covered() {
         .expect("seed 1085 is drawn");
     assert!(c.jitter_arcsec > 1.0 && c.gaps_per_hour > 10.0, "{c:?}");
     let out = try_run(&c).expect("the run");
-    let fit = &out
-        .results
-        .iter()
-        .find(|(n, _)| n == "fit")
-        .expect("fit result")
-        .1;
-    let (n, err) = (
-        fit.f64_values("N").unwrap(),
-        fit.f64_values("N_err").unwrap(),
-    );
+    let (n, err) = n_and_err(&out);
     for (g, channel) in ["`gyro_x`", "`gyro_y`", "`gyro_z`"].iter().enumerate() {
         assert!(
             out.warnings
