@@ -45,9 +45,11 @@
 //!   the same gate gives on the honest variances, its `f` solving
 //!   `sum_D r_i^2 / (V_i + f^2 q_i^2) = |D| - p` (Paule-Mandel; `p = 1` when `A_-2` is
 //!   estimated), which spends one of the quality's degrees of freedom. The weights keep their
-//!   own floor, so the estimate does not change. On 48 five-hour records N's sigma went from
-//!   6.8 % (with a third of the channels called poor and widened by their Birge ratio, 11 %
-//!   on average) to 7.0 %, its scatter being 7.1 %.
+//!   own floor, so the estimate does not change, except where the significance gate, which
+//!   reads these errors, now drops a term it kept (no N of the 5 h studies moved). On 48
+//!   five-hour rate-biased records at random biases N's sigma is 7.0 % for a scatter of
+//!   7.1 %, and no fit is poor; before, a third were, and their Birge widening made the mean
+//!   sigma 11 %.
 //! * **Significance gate** (`FitOptions::min_z_extra`, default 2): B, K, R terms below 2 sandwich
 //!   sigmas are dropped and the fit redone; a truly absent term otherwise biases `N` low through
 //!   the non-negativity clamp. `min_z_extra = 0` is the plain exact NNLS.
@@ -1099,7 +1101,8 @@ pub fn fit_allan_cached(
         // honest ones, and the quality, which uses the honest covariance, called the fit poor
         // (p < 1e-7 on a third of the channels). The errors and the quality take the floor
         // the honest variances give (pooled, one parameter); the weights keep theirs, so the
-        // estimate is the same.
+        // estimate is the same unless the significance gate below drops a term on these
+        // errors.
         let honest = spec.var_diag(&cv.sol.coeffs);
         let q_estimated = opts.fixed[0].is_none();
         let f_err = honest_floor(
