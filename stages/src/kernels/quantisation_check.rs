@@ -42,7 +42,6 @@
 //! with it), while a miss would give a confident wrong N (a 1 % error in `A_-2` moves a
 //! rate-biased N by several %). White angle noise above `sigma = w sqrt(0.406 / 12) = 0.18 w`
 //! is caught (0.18 arcsec for 1 arcsec pulses); less is not, and goes into N when Q is held.
-
 //!
 //! # The second test: all octaves alike
 //! Below the allowance a counter and white angle noise can still be told apart by how the
@@ -62,9 +61,10 @@
 //! the two tests fired on 2; with 0.2 arcsec of white angle noise on 1 arcsec pulses (a mean
 //! ratio of 1.48, under the first test's limit) the second caught 60 of 60, where the first
 //! caught 9 and N was 69 % high. A counter at a fraction close to 1/3 (every ratio 4/3) is
-//! taken for white noise: at these taus the two are then indistinguishable. On the
-//! randomized study's table-jitter records (0.4 arcsec jitter on 1.2 arcsec pulses) it caught
-//! ratios of 1.25 to 1.35 that alternate by //! less than 0.1, which the first test's limit of 1.48 let through.
+//! taken for white noise: at these taus the two are then indistinguishable. On one of the
+//! randomized study's table-jitter records (0.4 arcsec jitter on 1.2 to 2.1 arcsec pulses) it
+//! caught mean ratios of 1.33 and 1.35 with every octave raised (by 0.19 to 0.47), which the
+//! first test's limits of 1.47 and 1.48 let through.
 
 use statrs::distribution::{ContinuousCDF, StudentsT};
 

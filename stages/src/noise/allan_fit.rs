@@ -711,7 +711,7 @@ impl AllanFitStage {
                 // 34 lost rows per hour left N 5 times the truth, 4.8 sigma.)
                 let mut extra = 0.0;
                 if let (Some(q_held), "estimated") = (q_arcsec, source) {
-                    let q_fit = noise_terms(&fit, to_deg_h).q;
+                    let q_fit = n_measured.q;
                     extra = (q_fit * q_fit - q_held * q_held).max(0.0);
                     if extra > 0.0 {
                         let per_gap = extra * steps.gaps as f64 / steps.duration_s / s2;

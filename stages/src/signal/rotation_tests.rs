@@ -171,25 +171,23 @@ fn turns_that_only_the_encoder_rounding_moves_are_steady() {
     p.delay_s = 0.0039;
     p.table_jitter_arcsec = 0.02;
     p.inner_start_deg = 79.97;
-    let stages = r#"
-[stages.rate]
-type = "scale"
-inputs = ["sim"]
-params = { columns = ["gyro_x", "gyro_y", "gyro_z"], to = "deg/h" }
-
+    // The chain with `sync` between the rates and the revolutions.
+    let via_sync = CHAIN.replace(
+        "inputs = [\"rate\"]\nparams = { angle = \"inner_angle\" }",
+        "inputs = [\"sync\"]\nparams = { angle = \"table_angle\" }",
+    );
+    assert!(via_sync.contains("table_angle"), "{via_sync}");
+    let stages = format!(
+        r#"{via_sync}
 [stages.sync]
 type = "sync"
 inputs = ["rate"]
-params = { columns = ["gyro_x", "gyro_y", "gyro_z"], angle = "inner_angle", fallback_delay_s = DELAY }
-
-[stages.revolution]
-type = "revolution"
-inputs = ["sync"]
-params = { angle = "table_angle" }
+params = {{ columns = ["gyro_x", "gyro_y", "gyro_z"], angle = "inner_angle", fallback_delay_s = DELAY }}
 
 [results]
 keep = ["revolution"]
-"#;
+"#
+    );
     for delay in ["0.0", "0.0039"] {
         let (out, _) = run_on(&p, &stages.replace("DELAY", delay));
         let seg = result(&out, "revolution.segments");
