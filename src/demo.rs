@@ -11,7 +11,8 @@ use sagnac_engine::Registry;
 use sagnac_engine::exec::NoProgress;
 use sagnac_engine::runner::{RunRequest, run as run_pipeline};
 
-use crate::simulate_cmd::{preset, write_recording};
+use crate::simulate_cmd::write_recording;
+use sagnac_stages::kernels::simulate::preset;
 
 /// The recipes the demo runs (the files in `pipelines/`).
 const DITHERED: &str = include_str!("../pipelines/arw_dithered.toml");

@@ -94,8 +94,13 @@ enum Command {
     },
     /// Write a simulated recording (Parquet or CSV) with its truth in the file metadata.
     Simulate {
-        /// A preset: `dithered` (2 h at rest), `dithered_5h`, `rate_biased` (5 h at 60 deg/s) or
-        /// `lab_rate_biased` (2 h at 60 deg/s: 1.6" pulses, 3 ms delay, 8 s spin-up from 174 deg).
+        /// A preset. Noise tests: `dithered` (2 h at rest), `dithered_5h`, `rate_biased` (5 h at
+        /// 60 deg/s) or `lab_rate_biased` (2 h at 60 deg/s: 1.6" pulses, 3 ms delay, 8 s spin-up
+        /// from 174 deg). Dual-axis turntable (rate-biased, the paper's mode differences, lock-in
+        /// with run scatter): `sf_sweep` (12 rates 5-90 deg/s, 5 runs of +-10 revolutions, about
+        /// 6 h), `step1` (outer at -90 deg, +-10 revolutions x 5 at 60 deg/s), `step3` (inner
+        /// 60 and outer 6 deg/s for 15 min), `navigation` (the same for 1 h) or `alignment`
+        /// (+-20 revolutions at 60 deg/s for 40 min).
         #[arg(long, default_value = "dithered")]
         preset: String,
         /// Set a simulator parameter: `--set seed=7` (see `sagnac stages simulate`).

@@ -7,62 +7,10 @@ use std::process::ExitCode;
 use sagnac_engine::config::value_from_text;
 use sagnac_engine::diagnostic::did_you_mean;
 use sagnac_stages::io::recording::recording_table;
-use sagnac_stages::kernels::simulate::{Mode, RampShape, SimParams, simulate};
+use sagnac_stages::kernels::simulate::{PRESETS, SimParams, preset, simulate};
 
 /// File metadata key holding the truth JSON in a simulated Parquet recording.
 pub const TRUTH_KEY: &str = "truth";
-
-/// Preset parameters by name.
-pub fn preset(name: &str) -> Option<SimParams> {
-    let mut p = SimParams::default();
-    match name {
-        "dithered" => {
-            p.mode = Mode::Dithered;
-            p.duration_s = 7200.0;
-        }
-        "dithered_5h" => {
-            p.mode = Mode::Dithered;
-            p.duration_s = 18_000.0;
-        }
-        "rate_biased" => {
-            p.mode = Mode::RateBiased;
-            p.duration_s = 18_000.0;
-            p.inner_rate_deg_s = 60.0;
-            // The issue's headline case has no bias instability: methods.md 9's 0.002 deg/h is,
-            // in rate-biased mode, larger than the ARW's Allan deviation beyond a minute (Gauss-
-            // Markov with 600 s: white noise of 0.0012 deg/sqrt(h), four times N, in the same
-            // octaves; flicker: 0.0013 deg/h flat against N's 0.0006 deg/h at 1000 s), so the
-            // record then measures the sum, not N. `--set bias_instability_deg_h=[...]` adds it.
-            p.bias_instability_deg_h = [0.0; 3];
-        }
-        "lab_rate_biased" => {
-            // Issue 17's recordings from another simulator: 2 h at 200 Hz, 1.6" pulses,
-            // ARW 0.001 deg/sqrt(h), a 3 ms delay, 2 s rest, an 8 s uniform spin-up to
-            // 60 deg/s from 174 deg (so the first whole revolution after the spin-up begins
-            // inside the ramp); the mode's harmonics, ripple and temperature trend.
-            p.mode = Mode::RateBiased;
-            p.duration_s = 7200.0;
-            p.sample_rate_hz = 200.0;
-            p.pulse_weight_arcsec = [1.6; 3];
-            p.arw_deg_rth = Some([0.001; 3]);
-            p.delay_s = 0.003;
-            p.rest_s = 2.0;
-            p.spin_up_s = Some(8.0);
-            p.ramp_shape = RampShape::Uniform;
-            p.inner_start_deg = 174.0;
-            p.inner_rate_deg_s = 60.0;
-            // No bias instability, as in `rate_biased`: 0.002 deg/h would outweigh the ARW's
-            // Allan deviation beyond a few minutes (Gauss-Markov, 600 s: white noise of
-            // 0.0012 deg/sqrt(h) in the same octaves as N) and the record would measure the
-            // sum, not N. `--set bias_instability_deg_h=[...]` adds it.
-            p.bias_instability_deg_h = [0.0; 3];
-        }
-        _ => return None,
-    }
-    Some(p)
-}
-
-const PRESETS: &[&str] = &["dithered", "dithered_5h", "rate_biased", "lab_rate_biased"];
 
 /// Applies `--set` overrides to parameters.
 pub fn with_sets(params: &SimParams, sets: &[(String, String)]) -> Result<SimParams, String> {
@@ -182,6 +130,7 @@ pub fn run(preset_name: &str, sets: &[(String, String)], out: &Path) -> ExitCode
 #[cfg(test)]
 mod tests {
     use super::*;
+    use sagnac_stages::kernels::simulate::{Mode, RampShape};
 
     #[test]
     fn lab_rate_biased_is_the_issue_17_headline_case() {

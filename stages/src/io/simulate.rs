@@ -131,6 +131,42 @@ const PARAMS: &[(&str, &str, &str, &str)] = &[
         "b'-frame biases",
     ),
     (
+        "gyro_sf_error_ppm",
+        "[float; 3]",
+        "ppm",
+        "real-gyro scale-factor errors k_i, on top of the b' errors",
+    ),
+    (
+        "mount_tilt_arcsec",
+        "[float; 2]",
+        "arcsec",
+        "rigid tilt of the IMU against the rotation axis, about x_b then y_b (1\" about y_b: gyro x about -6.9 ppm, the b-frame z virtual gyro only to second order)",
+    ),
+    (
+        "lock_in_deg_s",
+        "float",
+        "deg/s",
+        "lock-in rate: scale factor sqrt(1 - (lock_in / input rate)^2) of each gyro above the mode switch; rate-biased mode only (the dither removes it); the turntable presets use 0.05",
+    ),
+    (
+        "rate_bias_threshold_deg_s",
+        "float",
+        "deg/s",
+        "mode switch: a gyro is rate-biased (lock-in, run scatter) while its input rate is at least this, dithered below",
+    ),
+    (
+        "sf_run_scatter_ppm",
+        "[float; 2]",
+        "ppm",
+        "run-to-run scale-factor scatter [a, b]: sigma_run = a + b (30 deg/s / rate)^2, a new offset per gyro each time the inner axis starts from rest; rate-biased mode only; the turntable presets use [0.5, 2.5]",
+    ),
+    (
+        "sf_drift_ppm",
+        "float",
+        "ppm",
+        "thermal scale-factor drift of every gyro, linear over the record",
+    ),
+    (
         "rest_s",
         "float",
         "s",
@@ -193,6 +229,36 @@ const PARAMS: &[(&str, &str, &str, &str)] = &[
     ),
     ("encoder_noise_deg", "float", "deg", "white encoder noise"),
     (
+        "encoder_error_arcsec",
+        "[float; 2]",
+        "arcsec",
+        "encoder accuracy: amplitudes of a once- and a twice-per-revolution error of both axes' reported angles (random phases)",
+    ),
+    (
+        "axis_nonorthogonality_arcsec",
+        "float",
+        "arcsec",
+        "inner axis tilted from perpendicular to the outer axis (about the outer gimbal's y axis)",
+    ),
+    (
+        "wobble_arcsec",
+        "float",
+        "arcsec",
+        "wobble of the inner axis in the outer gimbal frame (random phase)",
+    ),
+    (
+        "wobble_harmonic",
+        "integer",
+        "",
+        "harmonic of the inner angle at which the wobble cones; 1 is a constant tilt of the axis in the body",
+    ),
+    (
+        "lever_arm_m",
+        "[float; 3]",
+        "m",
+        "accelerometers' offset from the axes' intersection, b-frame (tangential, centripetal and Coriolis terms)",
+    ),
+    (
         "table_jitter_arcsec",
         "float",
         "arcsec",
@@ -224,6 +290,18 @@ const PARAMS: &[(&str, &str, &str, &str)] = &[
         "accelerometer velocity quantum",
     ),
     ("acc_bias_ug", "[float; 3]", "ug", "accelerometer biases"),
+    (
+        "acc_sf_error_ppm",
+        "[float; 3]",
+        "ppm",
+        "accelerometer scale-factor errors (a-frame)",
+    ),
+    (
+        "acc_misalignment_arcsec",
+        "[float; 6]",
+        "arcsec",
+        "accelerometer misalignments xy, xz, yx, yz, zx, zy (a-frame, sensitivity of axis i to axis j)",
+    ),
     (
         "dropped_rows",
         "[integer]",

@@ -65,6 +65,18 @@ pub fn transpose(m: &[[f64; 3]; 3]) -> [[f64; 3]; 3] {
     out
 }
 
+/// `R_x(a)`: active rotation about x (methods.md 0).
+pub fn rot_x(a: f64) -> [[f64; 3]; 3] {
+    let (s, c) = a.sin_cos();
+    [[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]]
+}
+
+/// `R_y(a)`: active rotation about y.
+pub fn rot_y(a: f64) -> [[f64; 3]; 3] {
+    let (s, c) = a.sin_cos();
+    [[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]]
+}
+
 /// Somigliana normal gravity (methods.md section 0), m/s^2.
 pub fn normal_gravity(latitude_deg: f64, height_m: f64) -> f64 {
     let s2 = (latitude_deg * DEG).sin().powi(2);

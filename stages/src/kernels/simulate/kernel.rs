@@ -1,9 +1,11 @@
 //! The per-sample kernel: one fixed-size chunk of rows, deterministic signals plus the
 //! chunk's white-noise streams.
 
-use super::geometry::{C_B_A, mat_vec};
+use super::geometry::mat_vec;
 use super::jitter::TableJitter;
 use super::noise::{normal, purpose, stream};
+use super::scale_model::ScaleModel;
+use super::table_errors::{EncoderError, NodeState, TableErrors};
 use super::trajectory::{Profile, RippleModel};
 
 /// Resolved per-run constants for the sample kernel (SI / pulse units).
@@ -30,6 +32,15 @@ pub(super) struct Ctx {
     /// Slow rate noise (bias instability + rate random walk) per gyro, pulses/s, on the grid
     /// of every `SLOW_STEP`-th sample instant.
     pub(super) slow: [Vec<f64>; 3],
+    /// `C_b^a` with the IMU's mounting tilt and the accelerometers' scale factors and
+    /// misalignments: body specific force -> a-frame accelerometers.
+    pub(super) acc_map: [[f64; 3]; 3],
+    /// Turntable imperfections and the lever arm (`None`: the ideal table's fast path).
+    pub(super) table_errors: Option<TableErrors>,
+    /// Scale factor versus rate (`None`: constant scale factors).
+    pub(super) scale: Option<ScaleModel>,
+    /// Encoder errors of the inner and the outer axis (`None`: exact encoders).
+    pub(super) encoder_error: Option<[EncoderError; 2]>,
     pub(super) acc: Option<AccCtx>,
     pub(super) delay: f64,
     pub(super) enc_res: f64,
@@ -255,8 +266,14 @@ impl Ctx {
         let inv_run = 1.0 / self.run_s;
         let inv_dt = 1.0 / dt;
         let inv_step = 1.0 / SLOW_STEP as f64;
-        let outer_static_deg =
-            wrap_deg(self.outer.pieces[0].th0 * RAD_TO_DEG, self.enc_res, inv_res);
+        let outer_static_deg = {
+            let be = self.outer.pieces[0].th0;
+            let be = self
+                .encoder_error
+                .as_ref()
+                .map_or(be, |[_, e]| be + e.at(be));
+            wrap_deg(be * RAD_TO_DEG, self.enc_res, inv_res)
+        };
         let mut pows: Vec<(f64, f64)> = vec![(1.0, 0.0); self.hkmax + 1];
         let mut sincs: Vec<f64> = vec![1.0; self.harmonics.len()];
         let mut sinc_rate = 0.0;
@@ -270,6 +287,7 @@ impl Ctx {
         let moved = ripple_on || jitter.is_some();
         // Ripple plus jitter angle at the start of the current row.
         let mut rip0 = 0.0;
+        let mut run_hint = 0;
         for j in 0..n {
             let row = (start + j) as u64;
             let t0 = row as f64 * dt;
@@ -338,6 +356,29 @@ impl Ctx {
                     };
                     (sb, cb, bed)
                 };
+                if let Some(te) = &self.table_errors {
+                    let node = NodeState {
+                        c,
+                        s,
+                        theta: ti.th + x * dt * ti.w,
+                        w_in: wn,
+                        a_in: self.inner.pieces[ti.piece].a,
+                        cb,
+                        sb,
+                        w_out: bed,
+                        a_out: if self.outer.is_static {
+                            0.0
+                        } else {
+                            self.outer.pieces[to.piece].a
+                        },
+                    };
+                    let (wn_b, fn_b) = te.node(&node, self.w_enu, self.g);
+                    for k in 0..3 {
+                        wb[k] += w * wn_b[k];
+                        fb[k] += w * fn_b[k];
+                    }
+                    continue;
+                }
                 let vx = self.w_enu[0];
                 let vy = cb * self.w_enu[1] + sb * self.w_enu[2];
                 let vz = -sb * self.w_enu[1] + cb * self.w_enu[2];
@@ -391,7 +432,11 @@ impl Ctx {
             // interval midpoint.
             let m = row as usize / SLOW_STEP;
             let frac = ((row as usize % SLOW_STEP) as f64 + 0.5) * inv_step;
-            let inc = mat_vec(&self.gyro_map, wb);
+            let mut inc = mat_vec(&self.gyro_map, wb);
+            if let Some(sm) = &self.scale {
+                let offsets = sm.offsets(row, &mut run_hint);
+                sm.apply(&mut inc, t0 + 0.5 * dt, offsets);
+            }
             for (i, g) in [&mut *g0, &mut *g1, &mut *g2].into_iter().enumerate() {
                 let sl = &self.slow[i];
                 let slow = if sl.is_empty() {
@@ -406,9 +451,15 @@ impl Ctx {
                 g[j] = v.to_bits() as i64;
             }
             if let (Some(a), Some(actx)) = (acc.as_mut(), self.acc.as_ref()) {
-                let fa = mat_vec(&C_B_A, fb);
+                let fa = mat_vec(&self.acc_map, fb);
+                // The fast path's force is in units of g; the general one is in m/s^2.
+                let force_scale = if self.table_errors.is_some() {
+                    1.0
+                } else {
+                    self.g
+                };
                 for i in 0..3 {
-                    let mut v = (fa[i] * self.g + actx.bias[i]) * dt;
+                    let mut v = (fa[i] * force_scale + actx.bias[i]) * dt;
                     if actx.vrw_std > 0.0 {
                         v += actx.vrw_std * normal(&mut rng_a);
                     }
@@ -432,6 +483,9 @@ impl Ctx {
             if let Some(jt) = jitter {
                 th_in += jt.at_position((row + 1) as f64 - self.delay * inv_dt);
             }
+            if let Some([e_in, _]) = &self.encoder_error {
+                th_in += e_in.at(th_in);
+            }
             let mut ang_in = th_in * RAD_TO_DEG;
             if self.enc_noise > 0.0 {
                 ang_in += self.enc_noise * normal(&mut rng_e);
@@ -440,11 +494,14 @@ impl Ctx {
             outer[j] = if self.outer.is_static && self.enc_noise == 0.0 {
                 outer_static_deg
             } else {
-                let be = if enc_fast && !self.outer.is_static {
+                let mut be = if enc_fast && !self.outer.is_static {
                     to.th + to.off_d[OFF_ENC]
                 } else {
                     self.outer.eval(t1 - self.delay, to.piece).0
                 };
+                if let Some([_, e_out]) = &self.encoder_error {
+                    be += e_out.at(be);
+                }
                 let mut ang_out = be * RAD_TO_DEG;
                 if self.enc_noise > 0.0 {
                     ang_out += self.enc_noise * normal(&mut rng_e);

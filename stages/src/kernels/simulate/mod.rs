@@ -32,12 +32,17 @@ pub mod geometry;
 pub mod jitter;
 mod kernel;
 pub mod noise;
+pub mod presets;
+pub mod scale_model;
+pub mod table_errors;
 pub mod trajectory;
 
 #[cfg(test)]
 mod motion_tests;
 #[cfg(test)]
 mod tests;
+#[cfg(test)]
+mod turntable_tests;
 
 use std::f64::consts::TAU;
 use std::fmt;
@@ -51,11 +56,16 @@ pub use geometry::{
     earth_rate_on_gyros_deg_h, earth_rate_on_gyros_rotating_mean_deg_h, normal_gravity,
 };
 pub use jitter::TableJitter;
+pub use presets::{PRESETS, preset};
+pub use scale_model::ScaleFactorRun;
+pub use table_errors::Wobble;
 pub use trajectory::{ProfilePiece, RampShape, Ripple, STAIR_STEPS, Segment};
 
-use geometry::{earth_rate_enu, km_matrix, mat_mul, mat_vec};
+use geometry::{earth_rate_enu, km_matrix, mat_mul, mat_vec, rot_x, rot_y, transpose};
 use kernel::{AccCtx, ChunkOut, Ctx, SLOW_STEP};
 use noise::{Quantiser, normal, purpose, stream};
+use scale_model::ScaleModel;
+use table_errors::{EncoderError, TableErrors};
 use trajectory::{Profile, RampSpec, RippleModel};
 
 /// Rows per parallel work unit. Fixed (not derived from the thread count) so that the random
@@ -173,6 +183,25 @@ pub struct SimParams {
     pub misalignment_arcsec: [f64; 5],
     /// b'-frame biases `(eps_x, eps_y, eps_z)`, deg/h. Default 0.
     pub bprime_bias_deg_h: [f64; 3],
+    /// Real-gyro scale-factor errors `k_i` (a-frame, on top of the b' errors), ppm. Default 0.
+    pub gyro_sf_error_ppm: [f64; 3],
+    /// Rigid tilt of the IMU against the table's rotation axis, about `x_b` then `y_b`, arcsec:
+    /// vectors reach the gyros as `R_y(-t_y) R_x(-t_x) v^b`. Default 0. (A 1" tilt about
+    /// `y_b` changes gyro x's apparent scale factor by about -6.9 ppm and the b-frame z virtual
+    /// gyro's only to second order; methods.md 2.)
+    pub mount_tilt_arcsec: [f64; 2],
+    /// Lock-in rate of every gyro, deg/s of input rate; rate-biased mode only (the dither
+    /// removes it). Default 0 (off); methods.md 2 suggests 0.05.
+    pub lock_in_deg_s: f64,
+    /// A gyro is rate-biased (and sees the lock-in and the run scatter) while the magnitude
+    /// of its input rate is at least this, deg/s; below it is dithered. Default 1.
+    pub rate_bias_threshold_deg_s: f64,
+    /// Run-to-run scale-factor scatter `sigma_run(Omega) = a + b (30 deg/s / Omega)^2` ppm as
+    /// `[a, b]`, a fresh offset per gyro each time the inner axis starts from rest (a run);
+    /// rate-biased mode only. Default `[0, 0]`; methods.md 2 suggests `[0.5, 2.5]`.
+    pub sf_run_scatter_ppm: [f64; 2],
+    /// Thermal scale-factor drift of every gyro, linear over the record, ppm. Default 0.
+    pub sf_drift_ppm: f64,
     /// Rest at the start of the record before any motion, s (whole samples). Default 5.
     pub rest_s: f64,
     /// Maximum (mean, for trapezoidal ramps) table acceleration of the ramps, deg/s^2: a ramp
@@ -203,6 +232,19 @@ pub struct SimParams {
     pub encoder_resolution_deg: f64,
     /// White encoder noise std, deg. Default 0.
     pub encoder_noise_deg: f64,
+    /// Encoder accuracy: amplitudes of a once- and a twice-per-revolution error of both
+    /// axes' reported angles (independent random phases from the seed), arcsec. Default 0.
+    pub encoder_error_arcsec: [f64; 2],
+    /// Non-orthogonality of the inner axis to the outer axis (a tilt about the outer gimbal's
+    /// y axis), arcsec. Default 0.
+    pub axis_nonorthogonality_arcsec: f64,
+    /// Wobble of the inner axis in the outer gimbal frame, arcsec (random phase). Default 0.
+    pub wobble_arcsec: f64,
+    /// Harmonic of the inner angle at which the wobble cones (1 is a constant tilt of the
+    /// rotation axis in the body). Default 2.
+    pub wobble_harmonic: u32,
+    /// Lever arm from the axes' intersection to the accelerometers, b-frame, m. Default 0.
+    pub lever_arm_m: [f64; 3],
     /// Turntable angle jitter, a real inner-axis motion seen by the gyros and the encoder:
     /// steady-state rms of a first-order Gauss-Markov angle over the whole record (rest
     /// included), arcsec. Default 0 (off).
@@ -223,6 +265,11 @@ pub struct SimParams {
     pub acc_quantum_m_s: f64,
     /// Accelerometer bias per a-frame axis, micro-g. Default 0.
     pub acc_bias_ug: [f64; 3],
+    /// Accelerometer scale-factor error per a-frame axis, ppm. Default 0.
+    pub acc_sf_error_ppm: [f64; 3],
+    /// Accelerometer misalignments (a-frame, sensitivity of axis i to axis j) ordered
+    /// `xy, xz, yx, yz, zx, zy`, arcsec. Default 0.
+    pub acc_misalignment_arcsec: [f64; 6],
     /// Rows (0-based indices into the generated record) removed from the output. Default empty.
     pub dropped_rows: Vec<usize>,
     /// Additional random row losses, expected number per hour. Default 0.
@@ -257,6 +304,12 @@ impl Default for SimParams {
             sf_error_ppm: [0.0; 3],
             misalignment_arcsec: [0.0; 5],
             bprime_bias_deg_h: [0.0; 3],
+            gyro_sf_error_ppm: [0.0; 3],
+            mount_tilt_arcsec: [0.0; 2],
+            lock_in_deg_s: 0.0,
+            rate_bias_threshold_deg_s: 1.0,
+            sf_run_scatter_ppm: [0.0; 2],
+            sf_drift_ppm: 0.0,
             rest_s: 5.0,
             max_accel_deg_s2: 30.0,
             spin_up_s: None,
@@ -269,6 +322,11 @@ impl Default for SimParams {
             delay_s: 0.001,
             encoder_resolution_deg: 1e-4,
             encoder_noise_deg: 0.0,
+            encoder_error_arcsec: [0.0; 2],
+            axis_nonorthogonality_arcsec: 0.0,
+            wobble_arcsec: 0.0,
+            wobble_harmonic: 2,
+            lever_arm_m: [0.0; 3],
             table_jitter_arcsec: 0.0,
             table_jitter_tau_s: 0.02,
             dither_scramble: false,
@@ -276,6 +334,8 @@ impl Default for SimParams {
             acc_vrw_ug_rthz: 5.0,
             acc_quantum_m_s: 1e-5,
             acc_bias_ug: [0.0; 3],
+            acc_sf_error_ppm: [0.0; 3],
+            acc_misalignment_arcsec: [0.0; 6],
             dropped_rows: Vec::new(),
             drop_rate_per_hour: 0.0,
         }
@@ -351,6 +411,18 @@ pub struct Truth {
     pub acc_initial_phase: [f64; 3],
     /// Sorted 0-based indices (into the generated record) of the removed rows.
     pub dropped_rows: Vec<usize>,
+    /// Lock-in rate in effect, deg/s (0 in dithered mode whatever the parameter says).
+    #[serde(default)]
+    pub lock_in_deg_s: f64,
+    /// The runs of the inner axis and their scale-factor offsets (empty without run scatter).
+    #[serde(default)]
+    pub sf_runs: Vec<ScaleFactorRun>,
+    /// The inner axis's wobble, if any.
+    #[serde(default)]
+    pub wobble: Option<Wobble>,
+    /// Encoder error phases, rad: `[inner, outer]`, each `[once, twice]` per revolution.
+    #[serde(default)]
+    pub encoder_error_phase_rad: [[f64; 2]; 2],
 }
 
 impl Truth {
@@ -553,6 +625,29 @@ fn validate(p: &SimParams) -> Result<(), SimError> {
             "delay_s must not exceed duration_s in magnitude when table_jitter_arcsec > 0",
         ));
     }
+    finite("gyro_sf_error_ppm", &p.gyro_sf_error_ppm)?;
+    finite("mount_tilt_arcsec", &p.mount_tilt_arcsec)?;
+    nonneg("lock_in_deg_s", &[p.lock_in_deg_s])?;
+    nonneg("rate_bias_threshold_deg_s", &[p.rate_bias_threshold_deg_s])?;
+    if p.lock_in_deg_s > 0.0 && p.rate_bias_threshold_deg_s <= p.lock_in_deg_s {
+        return Err(invalid(
+            "rate_bias_threshold_deg_s must exceed lock_in_deg_s: below the lock-in a rate-biased gyro is locked and counts nothing",
+        ));
+    }
+    nonneg("sf_run_scatter_ppm", &p.sf_run_scatter_ppm)?;
+    finite("sf_drift_ppm", &[p.sf_drift_ppm])?;
+    nonneg("encoder_error_arcsec", &p.encoder_error_arcsec)?;
+    finite(
+        "axis_nonorthogonality_arcsec",
+        &[p.axis_nonorthogonality_arcsec],
+    )?;
+    nonneg("wobble_arcsec", &[p.wobble_arcsec])?;
+    if p.wobble_harmonic == 0 {
+        return Err(invalid("wobble_harmonic must be >= 1"));
+    }
+    finite("lever_arm_m", &p.lever_arm_m)?;
+    finite("acc_sf_error_ppm", &p.acc_sf_error_ppm)?;
+    finite("acc_misalignment_arcsec", &p.acc_misalignment_arcsec)?;
     nonneg("acc_vrw_ug_rthz", &[p.acc_vrw_ug_rthz])?;
     nonneg("acc_quantum_m_s", &[p.acc_quantum_m_s])?;
     finite("acc_bias_ug", &p.acc_bias_ug)?;
@@ -702,12 +797,82 @@ pub fn simulate(params: &SimParams) -> Result<Recording, SimError> {
     let s_rad = p.pulse_weight_arcsec.map(|s| s * ARCSEC);
     let gamma = p.misalignment_arcsec.map(|g| g * ARCSEC);
     let km = km_matrix(p.sf_error_ppm.map(|k| k * 1e-6), gamma);
+    // The IMU's tilt against the rotation axis turns body vectors before anything else.
+    let mount = (p.mount_tilt_arcsec != [0.0; 2]).then(|| {
+        let [tx, ty] = p.mount_tilt_arcsec.map(|t| t * ARCSEC);
+        transpose(&mat_mul(&rot_x(tx), &rot_y(ty)))
+    });
     let mut gyro_map = mat_mul(&C_B_A, &km);
+    if let Some(m) = &mount {
+        gyro_map = mat_mul(&gyro_map, m);
+    }
     for (i, row) in gyro_map.iter_mut().enumerate() {
         for x in row.iter_mut() {
+            *x *= 1.0 + p.gyro_sf_error_ppm[i] * 1e-6;
             *x /= s_rad[i];
         }
     }
+    let mut acc_map = C_B_A;
+    if p.acc_sf_error_ppm != [0.0; 3] || p.acc_misalignment_arcsec != [0.0; 6] {
+        let m = p.acc_misalignment_arcsec.map(|x| x * ARCSEC);
+        let k = p.acc_sf_error_ppm.map(|x| x * 1e-6);
+        let e = [
+            [1.0 + k[0], m[0], m[1]],
+            [m[2], 1.0 + k[1], m[3]],
+            [m[4], m[5], 1.0 + k[2]],
+        ];
+        acc_map = mat_mul(&e, &acc_map);
+    }
+    if let Some(m) = &mount {
+        acc_map = mat_mul(&acc_map, m);
+    }
+    // Turntable errors: phases drawn from their own stream, so every other draw is unchanged.
+    let mut trng = stream(p.seed, purpose::TABLE_ERRORS, 0);
+    let enc_phase: [[f64; 2]; 2] =
+        std::array::from_fn(|_| std::array::from_fn(|_| TAU * trng.random::<f64>()));
+    let wobble_phase = TAU * trng.random::<f64>();
+    let encoder_error = enc_phase.map(|ph| EncoderError {
+        terms: std::array::from_fn(|k| (p.encoder_error_arcsec[k] * ARCSEC, ph[k])),
+    });
+    let wobble = (p.wobble_arcsec > 0.0).then_some(Wobble {
+        amplitude_rad: p.wobble_arcsec * ARCSEC,
+        harmonic: p.wobble_harmonic,
+        phase_rad: wobble_phase,
+    });
+    let table_errors = TableErrors::new(
+        p.axis_nonorthogonality_arcsec * ARCSEC,
+        wobble,
+        p.lever_arm_m,
+    );
+    // Scale factor versus rate: lock-in and run scatter in rate-biased mode only.
+    let lock_in_deg_s = if rate_biased { p.lock_in_deg_s } else { 0.0 };
+    let mut sf_runs: Vec<ScaleFactorRun> = Vec::new();
+    if rate_biased && p.sf_run_scatter_ppm != [0.0; 2] {
+        let mut rrng = stream(p.seed, purpose::SF_RUNS, 0);
+        for (start, end, w) in scale_model::runs_of(&inner.pieces, rows as u64, dt) {
+            let rate = w / DEG;
+            let sigma = scale_model::run_sigma_ppm(p.sf_run_scatter_ppm, rate);
+            sf_runs.push(ScaleFactorRun {
+                start_row: start,
+                end_row: end,
+                t_start_s: start as f64 * dt,
+                t_end_s: end as f64 * dt,
+                max_rate_deg_s: rate,
+                sigma_ppm: sigma,
+                offset_ppm: std::array::from_fn(|_| sigma * normal(&mut rrng)),
+            });
+        }
+    }
+    let scale = ScaleModel {
+        lock_in: lock_in_deg_s * DEG,
+        threshold: p.rate_bias_threshold_deg_s * DEG,
+        pulse_weight: s_rad,
+        drift_per_s: p.sf_drift_ppm * 1e-6 / run_s,
+        runs: sf_runs
+            .iter()
+            .map(|r| (r.start_row, r.end_row, r.offset_ppm.map(|x| x * 1e-6)))
+            .collect(),
+    };
     let eps_a = mat_vec(&C_B_A, p.bprime_bias_deg_h.map(|e| e * DEG_PER_H));
     let const_rate: [f64; 3] =
         std::array::from_fn(|i| (eps_a[i] + p.bias_deg_h[i] * DEG_PER_H) / s_rad[i]);
@@ -761,6 +926,13 @@ pub fn simulate(params: &SimParams) -> Result<Recording, SimError> {
         hkmax,
         arw_std: std::array::from_fn(|i| arw[i] * DEG_PER_RTH * dt.sqrt() / s_rad[i]),
         slow,
+        acc_map,
+        table_errors,
+        scale: (!scale.is_identity()).then_some(scale),
+        encoder_error: encoder_error
+            .iter()
+            .any(|e| !e.is_zero())
+            .then_some(encoder_error),
         acc: p.accelerometers.then(|| AccCtx {
             vrw_std: p.acc_vrw_ug_rthz * MICRO_G * dt.sqrt(),
             bias: p.acc_bias_ug.map(|b| b * MICRO_G),
@@ -903,6 +1075,7 @@ pub fn simulate(params: &SimParams) -> Result<Recording, SimError> {
         ),
         ("mode".to_string(), mode.as_str().to_string()),
         ("latitude_deg".to_string(), fmt_f(p.latitude_deg)),
+        ("height_m".to_string(), fmt_f(p.height_m)),
         ("description".to_string(), description),
     ];
 
@@ -968,6 +1141,10 @@ pub fn simulate(params: &SimParams) -> Result<Recording, SimError> {
         acc_bias_ug: p.acc_bias_ug,
         acc_initial_phase: acc_phase,
         dropped_rows: dropped,
+        lock_in_deg_s,
+        sf_runs,
+        wobble,
+        encoder_error_phase_rad: enc_phase,
     };
 
     Ok(Recording {

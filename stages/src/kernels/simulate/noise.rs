@@ -27,6 +27,10 @@ pub(crate) mod purpose {
     pub const TABLE_JITTER: u64 = 7;
     /// The dither's offset of each counter reading (per gyro).
     pub const DITHER: u64 = 8;
+    /// Scale-factor offsets of the runs (one sequential stream).
+    pub const SF_RUNS: u64 = 9;
+    /// Phases of the turntable's encoder errors and wobble (one stream).
+    pub const TABLE_ERRORS: u64 = 10;
 }
 
 pub(crate) fn stream(seed: u64, purpose: u64, index: u64) -> ChaCha8Rng {

@@ -587,6 +587,7 @@ fn metadata_and_serde() {
             "pulse_weight_arcsec",
             "mode",
             "latitude_deg",
+            "height_m",
             "description"
         ]
     );

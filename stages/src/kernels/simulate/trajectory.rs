@@ -84,6 +84,8 @@ pub(crate) struct Profile {
     pub pieces: Vec<Piece>,
     /// True when the axis never moves.
     pub is_static: bool,
+    /// Sample index at which the schedule's last hold ends (the last rate holds beyond it).
+    pub end_row: u64,
 }
 
 impl Profile {
@@ -123,7 +125,11 @@ impl Profile {
             k += hold;
         }
         let is_static = pieces.iter().all(|p| p.w0 == 0.0 && p.a == 0.0);
-        Self { pieces, is_static }
+        Self {
+            pieces,
+            is_static,
+            end_row: k,
+        }
     }
 
     /// Index of the piece holding sample interval `(row, row + 1]` in units of `dt`.
@@ -188,6 +194,17 @@ impl Profile {
             })
             .collect()
     }
+}
+
+/// Length of a schedule, s: `rest_s`, then every segment's ramp and hold, at `fs` with the
+/// ramps of `max_accel_deg_s2` (uniform and trapezoidal ramps last the same).
+pub fn schedule_length_s(rest_s: f64, segments: &[Segment], max_accel_deg_s2: f64, fs: f64) -> f64 {
+    let ramp = RampSpec {
+        max_accel_deg_s2,
+        shape: RampShape::Uniform,
+        first_ramp_s: None,
+    };
+    Profile::build(0.0, rest_s, segments, &ramp, fs).end_row as f64 / fs
 }
 
 /// Appends a constant-acceleration piece starting at sample `k0`; a piece at the same sample
