@@ -12,6 +12,7 @@ pub mod kernels;
 pub mod noise;
 pub mod report;
 pub mod signal;
+pub mod turntable;
 pub mod units;
 
 use sagnac_engine::Registry;
@@ -30,6 +31,7 @@ pub fn register_all(registry: &mut Registry) -> Result<(), DuplicateStage> {
     registry.register(signal::sync::factory())?;
     registry.register(signal::detrend::factory())?;
     registry.register(signal::gaps::factory())?;
+    registry.register(turntable::scale_factor::factory())?;
     registry.register(noise::allan::factory())?;
     registry.register(noise::allan_fit::factory())?;
     registry.register(report::compare::factory())?;

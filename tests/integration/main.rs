@@ -11,3 +11,4 @@ mod compare_modes;
 mod plot;
 mod plugins;
 mod robust_arw_study;
+mod scale_factor_vs_rate;

@@ -11,6 +11,6 @@ pub mod spectrum;
 pub mod sync;
 
 #[cfg(test)]
-mod rotation_tests;
+pub(crate) mod rotation_tests;
 #[cfg(test)]
 pub(crate) mod test_stage;
