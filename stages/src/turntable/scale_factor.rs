@@ -8,14 +8,17 @@ use std::sync::Arc;
 
 use arrow::array::{ArrayRef, AsArray, Float64Array, StringArray, UInt32Array};
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use rayon::prelude::*;
 use sagnac_engine::schema::{field, require_column};
 use sagnac_engine::{
     CreateCtx, ExecCtx, Needs, ParamDoc, ParamError, PlanError, PortDoc, Stage, StageDoc,
     StageError, StagePlan, Table, TypedFactory,
 };
 use serde::Deserialize;
+use std::f64::consts::TAU;
 
 use crate::columns::unit_in;
+use crate::kernels::angle::unwrap_in_place;
 use crate::kernels::motion::encoder_step;
 use crate::kernels::scale_factor::{
     MoveRates, PairScale, correct_for_bias_drift, fit_lock_in, move_rates, pair_scale,
@@ -104,7 +107,7 @@ pub fn factory() -> TypedFactory<ScaleFactorParams> {
         params: vec![
             ParamDoc::optional("columns", "[string]", "[\"gyro_x\", \"gyro_y\", \"gyro_z\"]", "the three gyro columns (a rate or an angle increment per row: `scale` them from pulses), in the order of `azimuths_deg`"),
             ParamDoc::optional("time", "string", "\"time\"", "time column"),
-            ParamDoc::optional("angle", "string", "\"table_angle\"", "the unwrapped, delay-compensated inner angle (from `sync`), any angle unit"),
+            ParamDoc::optional("angle", "string", "\"table_angle\"", "the inner angle, any angle unit, wrapped (a recorded angle, unwrapped here) or not (`sync`'s delay-compensated `table_angle`); a constant delay cancels over whole revolutions at constant rate"),
             ParamDoc::optional("tilt_deg", "float", "54.7356", "tilt of each gyro input axis from the rotation axis (cos of it divides K_rel)").unit("deg"),
             ParamDoc::optional("azimuths_deg", "[float]", "[0, 120, 240]", "azimuth of each gyro axis about the rotation axis (for the virtual gyro)").unit("deg"),
             ParamDoc::optional("virtual_z", "bool", "true", "also the b-frame z virtual gyro (channel `z_b`): the mean of the three gyros along the axis, free of the tilt sensitivity (methods.md 2)"),
@@ -424,7 +427,7 @@ impl Stage for ScaleFactorStage {
             "angle",
         )
         .map_err(|e| StageError::Internal(e.to_string()))?;
-        let angle: Vec<f64> = input
+        let mut angle: Vec<f64> = input
             .f64_values(&self.params.angle)?
             .iter()
             .map(|a| a * angle_unit.si)
@@ -435,6 +438,9 @@ impl Stage for ScaleFactorStage {
                 self.params.angle
             )));
         }
+        // A recorded angle wraps at 360 deg; `sync`'s output is already unwrapped and stays
+        // as it is.
+        unwrap_in_place(&time, &mut angle, TAU);
         let step_rad = self.encoder_step_rad(input)?;
         let opts = ScheduleOptions {
             resolution_deg: step_rad.to_degrees(),
@@ -454,31 +460,40 @@ impl Stage for ScaleFactorStage {
         }
         let nominal = schedule.noise.nominal_step_s;
         // Per gyro: increments in rad per row.
-        let mut inc: Vec<Vec<f64>> = Vec::new();
-        for c in &self.params.columns {
-            let f = schema
-                .field_with_name(c)
-                .map_err(|e| StageError::Internal(e.to_string()))?;
-            let unit = unit_in(f, &[Kind::Rate, Kind::Angle], "columns")
-                .map_err(|e| StageError::Internal(e.to_string()))?;
-            let per_row = if unit.kind == Kind::Rate {
-                unit.si * nominal
-            } else {
-                unit.si
-            };
-            let v: Vec<f64> = input.f64_values(c)?.iter().map(|x| x * per_row).collect();
-            if let Some(i) = first_non_finite(&v) {
-                return Err(StageError::data(format!("`{c}` is not finite at row {i}")));
-            }
-            inc.push(v);
-        }
+        let mut inc: Vec<Vec<f64>> = self
+            .params
+            .columns
+            .par_iter()
+            .map(|c| {
+                let f = schema
+                    .field_with_name(c)
+                    .map_err(|e| StageError::Internal(e.to_string()))?;
+                let unit = unit_in(f, &[Kind::Rate, Kind::Angle], "columns")
+                    .map_err(|e| StageError::Internal(e.to_string()))?;
+                let per_row = if unit.kind == Kind::Rate {
+                    unit.si * nominal
+                } else {
+                    unit.si
+                };
+                let mut v = input.f64_values(c)?;
+                for x in &mut v {
+                    *x *= per_row;
+                }
+                if let Some(i) = first_non_finite(&v) {
+                    return Err(StageError::data(format!("`{c}` is not finite at row {i}")));
+                }
+                Ok(v)
+            })
+            .collect::<Result<_, StageError>>()?;
         let axes = self.axes();
         let mut cos: Vec<f64> = axes.iter().map(|a| a[2]).collect();
         if self.params.virtual_z {
             // The b-frame z: the gyros' angles projected back on the axis (C_a^b's third row).
-            let n = time.len();
-            let z: Vec<f64> = (0..n)
-                .map(|r| (0..3).map(|i| axes[i][2] * inc[i][r]).sum())
+            let z: Vec<f64> = inc[0]
+                .par_iter()
+                .zip(&inc[1])
+                .zip(&inc[2])
+                .map(|((a, b), c)| axes[0][2] * a + axes[1][2] * b + axes[2][2] * c)
                 .collect();
             inc.push(z);
             cos.push(1.0);
@@ -488,36 +503,46 @@ impl Stage for ScaleFactorStage {
         let angle_var = step_rad * step_rad / 12.0;
 
         // Per channel, per pair.
-        let mut results: Vec<Vec<(PairScale, usize)>> = Vec::with_capacity(channels.len());
-        for (c, inc_c) in inc.iter().enumerate() {
-            let mut pairs = Vec::with_capacity(schedule.pairs.len());
-            let mut moves: Vec<(MoveRates, MoveRates)> = Vec::with_capacity(schedule.pairs.len());
-            for (k, pair) in schedule.pairs.iter().enumerate() {
-                let rates = |m: usize| {
-                    let mv = &schedule.moves[m];
-                    move_rates(
-                        &time,
-                        &angle,
-                        inc_c,
-                        (mv.span_start_row, mv.span_end_row),
-                        mv.revolutions,
-                        nominal,
-                        angle_var,
-                    )
-                };
-                let (p, m) = (rates(pair.plus), rates(pair.minus));
-                pairs.push((pair_scale(&p, &m, cos[c]), k));
-                moves.push((p, m));
-            }
-            let mut scales: Vec<PairScale> = pairs.iter().map(|p| p.0).collect();
-            if correct_for_bias_drift(&mut scales, &moves, cos[c]).is_none() && c == 0 {
-                ctx.warn(format!(
-                    "{} pair(s) only: the bias's change between a pair's two moves cannot be measured and is not in k_rel_std",
-                    scales.len()
-                ));
-            }
-            results.push(scales.into_iter().zip(pairs.iter().map(|p| p.1)).collect());
+        let per_channel: Vec<(Vec<(PairScale, usize)>, bool)> = inc
+            .par_iter()
+            .enumerate()
+            .map(|(c, inc_c)| {
+                let mut pairs = Vec::with_capacity(schedule.pairs.len());
+                let mut moves: Vec<(MoveRates, MoveRates)> =
+                    Vec::with_capacity(schedule.pairs.len());
+                for (k, pair) in schedule.pairs.iter().enumerate() {
+                    let rates = |m: usize| {
+                        let mv = &schedule.moves[m];
+                        move_rates(
+                            &time,
+                            &angle,
+                            inc_c,
+                            (mv.span_start_row, mv.span_end_row),
+                            mv.revolutions,
+                            nominal,
+                            angle_var,
+                        )
+                    };
+                    let (p, m) = (rates(pair.plus), rates(pair.minus));
+                    pairs.push((pair_scale(&p, &m, cos[c]), k));
+                    moves.push((p, m));
+                }
+                let mut scales: Vec<PairScale> = pairs.iter().map(|p| p.0).collect();
+                let drift_measured = correct_for_bias_drift(&mut scales, &moves, cos[c]).is_some();
+                (
+                    scales.into_iter().zip(pairs.iter().map(|p| p.1)).collect(),
+                    drift_measured,
+                )
+            })
+            .collect();
+        if per_channel.iter().any(|(_, measured)| !measured) {
+            ctx.warn(format!(
+                "{} pair(s) only: the bias's change between a pair's two moves cannot be measured and is not in k_rel_std",
+                schedule.pairs.len()
+            ));
         }
+        let results: Vec<Vec<(PairScale, usize)>> =
+            per_channel.into_iter().map(|(r, _)| r).collect();
         let lost: usize = schedule
             .pairs
             .iter()

@@ -7,7 +7,7 @@ use crate::kernels::simulate::geometry::{C_B_A, DEG, km_matrix, mat_mul, mat_vec
 use crate::kernels::simulate::presets::{preset, sweep_schedule};
 use crate::kernels::simulate::scale_model::lock_in_factor;
 use crate::kernels::simulate::trajectory::schedule_length_s;
-use crate::kernels::simulate::{SimParams, Truth};
+use crate::kernels::simulate::{Segment, SimParams, Truth};
 use crate::signal::rotation_tests::{result, run_on};
 
 /// `simulate` -> `scale` -> `sync` -> `scale_factor`.
@@ -122,6 +122,78 @@ fn noise_free_k_rel_to_a_hundredth_of_a_ppm_over_ten_revolutions() {
     let rates = result(&out, "sf.rates");
     assert_eq!(rates.num_rows(), 2 * 4);
     assert_eq!(u32s(&rates, "runs"), vec![2; 8]);
+}
+
+/// All noise and systematic errors off but the table's schedule (and any error a test adds).
+fn quiet(mut p: SimParams) -> SimParams {
+    p.arw_deg_rth = Some([0.0; 3]);
+    p.bias_deg_h = [0.0; 3];
+    p.bias_instability_deg_h = [0.0; 3];
+    p.rrw_deg_h_rth = [0.0; 3];
+    p.temperature_trend = Some(false);
+    p.harmonics = Some(Vec::new());
+    p.rate_ripple = Some(Vec::new());
+    p.pulse_weight_arcsec = [1e-5; 3];
+    p.encoder_resolution_deg = 0.0;
+    p.sf_error_ppm = [0.0; 3];
+    p.misalignment_arcsec = [0.0; 5];
+    p.bprime_bias_deg_h = [0.0; 3];
+    p.lock_in_deg_s = 0.0;
+    p.sf_run_scatter_ppm = [0.0; 2];
+    p.sf_drift_ppm = 0.0;
+    p
+}
+
+fn column(t: &Table, channel: &str, c: &str) -> Vec<f64> {
+    let ch = strings(t, "channel");
+    t.f64_values(c)
+        .unwrap()
+        .into_iter()
+        .zip(ch)
+        .filter(|(_, n)| n == channel)
+        .map(|(v, _)| v)
+        .collect()
+}
+
+#[test]
+fn a_one_arcsec_tilt_moves_the_real_gyros_and_not_the_virtual_z() {
+    // methods.md 2, validation 2, through the stage: the IMU tilted 1" about y_b.
+    let mut p = quiet(sweep(5, &[60.0], 10, 1));
+    p.mount_tilt_arcsec = [0.0, 1.0];
+    let (out, _) = run_on(&p, CHAIN);
+    let runs = result(&out, "sf");
+    let x = column(&runs, "gyro_x", "k_rel_ppm")[0];
+    let y = column(&runs, "gyro_y", "k_rel_ppm")[0];
+    let z = column(&runs, "z_b", "k_rel_ppm")[0];
+    assert!((x + 6.86).abs() < 0.02, "gyro_x {x} ppm");
+    assert!((y - 3.43).abs() < 0.02, "gyro_y {y} ppm");
+    assert!(z.abs() < 0.02, "z_b {z} ppm");
+}
+
+#[test]
+fn unequal_revolutions_and_a_schedule_without_rest_are_named() {
+    // + 3 revolutions, - 2 at the same rate, then a pair of 2 and 2; the table never rests.
+    let mut p = quiet(sweep(6, &[30.0], 2, 1));
+    p.rest_s = 0.0;
+    p.spin_up_s = Some(0.0);
+    let seg = |rate: f64, revs: f64| Segment {
+        rate_deg_s: rate,
+        duration_s: 360.0 * revs / rate.abs() + 2.0,
+    };
+    p.inner_schedule = vec![
+        seg(30.0, 3.0),
+        seg(-30.0, 2.0),
+        seg(30.0, 2.0),
+        seg(-30.0, 2.0),
+    ];
+    p.duration_s = schedule_length_s(0.0, &p.inner_schedule, 30.0, 200.0) - 1.0;
+    let (out, _) = run_on(&p, CHAIN);
+    let w = out.warnings.join("\n");
+    assert!(w.contains("no rest"), "{w}");
+    assert!(w.contains("revolution"), "{w}");
+    // The equal pair is still measured.
+    let runs = result(&out, "sf");
+    assert_eq!(column(&runs, "gyro_x", "k_rel").len(), 1, "{w}");
 }
 
 #[test]
