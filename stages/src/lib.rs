@@ -32,6 +32,7 @@ pub fn register_all(registry: &mut Registry) -> Result<(), DuplicateStage> {
     registry.register(signal::detrend::factory())?;
     registry.register(signal::gaps::factory())?;
     registry.register(turntable::scale_factor::factory())?;
+    registry.register(turntable::compensate::factory())?;
     registry.register(noise::allan::factory())?;
     registry.register(noise::allan_fit::factory())?;
     registry.register(report::compare::factory())?;
