@@ -9,6 +9,7 @@
 pub mod columns;
 pub mod io;
 pub mod kernels;
+pub mod navigation;
 pub mod noise;
 pub mod report;
 pub mod signal;
@@ -33,6 +34,7 @@ pub fn register_all(registry: &mut Registry) -> Result<(), DuplicateStage> {
     registry.register(signal::gaps::factory())?;
     registry.register(turntable::scale_factor::factory())?;
     registry.register(turntable::compensate::factory())?;
+    registry.register(navigation::strapdown::factory())?;
     registry.register(noise::allan::factory())?;
     registry.register(noise::allan_fit::factory())?;
     registry.register(report::compare::factory())?;
