@@ -8,6 +8,7 @@ mod cli_run;
 mod cli_validate;
 mod common;
 mod compare_modes;
+mod navigate;
 mod plot;
 mod plugins;
 mod robust_arw_study;

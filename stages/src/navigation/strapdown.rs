@@ -29,6 +29,7 @@ use sagnac_engine::{
 use serde::Deserialize;
 
 use crate::columns::unit_in;
+use crate::io::read::ASSUMED_SCHEMA_KEY;
 use crate::kernels::gap_fill::{GridMap, bridge, grid_map};
 use crate::kernels::simulate::geometry::{mat_mul, rot_x};
 use crate::kernels::strapdown::attitude::{Mat3, dcm_from_euler};
@@ -392,6 +393,8 @@ impl Strapdown {
                 );
                 0.0
             }
+            // Validation without the file: its metadata is unknown, not absent.
+            None if schema.metadata().contains_key(ASSUMED_SCHEMA_KEY) => 0.0,
             None => {
                 errors.push(
                     PlanError::invalid(format!(
@@ -411,10 +414,13 @@ impl Strapdown {
             }
             0.0
         });
+        let assumed = schema.metadata().contains_key(ASSUMED_SCHEMA_KEY);
         let height_m = height.unwrap_or_else(|| {
-            warnings.push(format!(
+            if !assumed {
+                warnings.push(format!(
                 "no height (`height_m` or file metadata `{HEIGHT_KEY}`): 0 m assumed; gravity is off by 3.1e-6 m/s^2 per metre of error, which a static run shows in v_u"
             ));
+            }
             0.0
         });
         let angles = if self.initial.is_some() {

@@ -19,7 +19,7 @@
 //!    revolutions and leaves at most about `2 |w_ie| |r|` in a velocity sum (1.5e-5 m/s at 10 cm).
 //!    Gaps in the record are not seen: every row is taken as one nominal step.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Arc;
 
 use arrow::array::{ArrayRef, Float64Array, RecordBatch};
@@ -102,8 +102,8 @@ pub fn factory() -> TypedFactory<CompensateParams> {
             ParamDoc::optional("accelerometers", "bool", "true if the accelerometer columns are present", "compensate the accelerometers too"),
             ParamDoc::optional("tilt_deg", "float", "54.7356", "tilt of each sensor axis from z_b (rows of C_b^a: sin t cos a, sin t sin a, cos t)").unit("deg"),
             ParamDoc::optional("azimuths_deg", "[float]", "[0, 120, 240]", "azimuth of each sensor axis about z_b").unit("deg"),
-            ParamDoc::optional("dithered", "table | string", "none (identity)", "the dithered-mode calibration: an inline table { dK_x = 9.0, gamma_xz = 3.0, eps_z = 0.01, ... } in ppm, arcsec, deg/h, or a TOML/JSON file (a flat table, rows of parameter, value, unit, or a summary.json whose `estimate` result has them); missing parameters are 0"),
-            ParamDoc::optional("residual", "table | string", "none (identity)", "the rate-biased residuals, applied after `dithered`: like `dithered`, or \"input\" for the second input"),
+            ParamDoc::optional("dithered", "table | string", "none (identity)", "the dithered-mode calibration: an inline table { dK_x = 9.0, gamma_xz = 3.0, eps_z = 0.01, ... } in ppm, arcsec, deg/h, or a TOML/JSON file (relative to the working directory; a flat table, rows of parameter, value, unit, or a summary.json whose `estimate` result has them); missing parameters are 0; \"none\" is the identity"),
+            ParamDoc::optional("residual", "table | string", "none (identity)", "the rate-biased residuals, applied after `dithered`: like `dithered` (\"none\" too), or \"input\" for the second input"),
             ParamDoc::optional("acc_bias_ug", "[float]", "[0, 0, 0]", "accelerometer biases per a-frame axis, removed").unit("ug"),
             ParamDoc::optional("acc_sf_ppm", "[float]", "[0, 0, 0]", "accelerometer scale-factor errors per a-frame axis, removed with the exact inverse").unit("ppm"),
             ParamDoc::optional("acc_misalignment_arcsec", "[float]", "[0, 0, 0, 0, 0, 0]", "accelerometer misalignments (a-frame, sensitivity of axis i to axis j) ordered xy, xz, yx, yz, zx, zy, removed with the exact inverse").unit("arcsec"),
@@ -117,7 +117,7 @@ pub fn factory() -> TypedFactory<CompensateParams> {
         outputs: vec![PortDoc::new("main", "the input with dtheta_x, dtheta_y, dtheta_z (rad) in place of the gyro columns and dv_x, dv_y, dv_z (m/s) in place of the accelerometer columns: compensated b-frame increments per row")],
         example: "[stages.comp]\ntype = \"compensate\"\ninputs = [\"rad\"]\nparams = { dithered = \"dithered.toml\", residual = { dK_x = 9.0, gamma_xz = 3.0, eps_z = 0.02 } }\n".into(),
     };
-    TypedFactory::new(doc, |p: CompensateParams, ctx: &CreateCtx| {
+    TypedFactory::new(doc, |p: CompensateParams, _ctx: &CreateCtx| {
         let mut errors = Vec::new();
         if p.columns.len() != 3 {
             errors.push(ParamError::new("columns", "needs the three gyro columns"));
@@ -173,11 +173,14 @@ pub fn factory() -> TypedFactory<CompensateParams> {
         let load = |s: &Option<Source>| -> Cal {
             match s {
                 None => Cal::Fixed(Ok(Calibration::default())),
-                Some(Source::Path(path)) if path == "input" => Cal::Input,
-                Some(Source::Path(path)) => {
-                    let path = resolve(&ctx.pipeline_dir, path);
-                    Cal::Fixed(Calibration::from_file(&path))
+                // A recipe's default for an optional calibration file (`--set` replaces it).
+                Some(Source::Path(path)) if path == "none" => {
+                    Cal::Fixed(Ok(Calibration::default()))
                 }
+                Some(Source::Path(path)) if path == "input" => Cal::Input,
+                // Relative to the working directory, as `read`'s path and `--input`: the
+                // file usually comes from the command line (`--set calibration=FILE`).
+                Some(Source::Path(path)) => Cal::Fixed(Calibration::from_file(Path::new(path))),
                 Some(Source::Inline(map)) => Cal::Fixed(Calibration::from_flat(map)),
             }
         };
@@ -191,15 +194,6 @@ pub fn factory() -> TypedFactory<CompensateParams> {
             params: p,
         }) as Box<dyn Stage>)
     })
-}
-
-fn resolve(dir: &Path, path: &str) -> PathBuf {
-    let p = Path::new(path);
-    if p.is_absolute() {
-        p.to_path_buf()
-    } else {
-        dir.join(p)
-    }
 }
 
 /// `C_b^a`: rows are the sensor axes in b, `(sin t cos a, sin t sin a, cos t)`.
@@ -690,6 +684,16 @@ mod tests {
         };
         let input = scaled(&p);
         let reference = compensate(RESIDUAL, std::slice::from_ref(&input)).unwrap();
+        // "none" is the identity, as leaving the calibration out.
+        let plain = compensate("", std::slice::from_ref(&input)).unwrap();
+        let none = compensate(
+            "dithered = \"none\"\nresidual = \"none\"",
+            std::slice::from_ref(&input),
+        )
+        .unwrap();
+        for c in DTHETA {
+            assert_eq!(plain.f64_values(c).unwrap(), none.f64_values(c).unwrap());
+        }
         // The gyros as rates in deg/h.
         let rates = scaled_to(&p, "deg/h");
         let from_rates = compensate(RESIDUAL, &[rates]).unwrap();
