@@ -139,7 +139,12 @@ fn a_recording_without_the_outer_angle_is_an_error_naming_it() {
     // Exit code 2: the pipeline is invalid against this file, found before a row is read.
     assert_eq!(o.code, 2, "{}", o.stderr);
     assert!(
-        o.stderr.contains("strapdown") && o.stderr.contains("no column `outer_angle`"),
+        // The first stage that needs it says so, at its TOML line: `sync` compensates both
+        // angles.
+        o.stderr.contains("stage `sync`")
+            && o.stderr
+                .contains("the column `outer_angle`, but the input has no numeric angle column")
+            && o.stderr.contains("navigate.toml:35"),
         "{}",
         o.stderr
     );

@@ -8,40 +8,13 @@ use arrow::datatypes::{Field, Schema};
 
 use super::strapdown::factory;
 use crate::io::recording::recording_table;
-use crate::kernels::simulate::geometry::{ARCSEC, DEG, mat_mul, rot_x};
-use crate::kernels::simulate::{Recording, SimParams, preset, simulate};
-use crate::kernels::strapdown::attitude::{Mat3, attitude_error, dcm_from_euler, euler_from_dcm};
+use crate::kernels::simulate::geometry::{ARCSEC, DEG};
+use crate::kernels::simulate::{Recording, simulate};
+use crate::kernels::strapdown::attitude::{attitude_error, dcm_from_euler, euler_from_dcm};
+use crate::kernels::strapdown::tests::{noise_free, true_attitude};
 use crate::signal::sync::SOURCE_COLUMN_KEY;
 use crate::signal::test_stage::run_stage;
 use sagnac_engine::Table;
-
-/// A preset with every error off, 1e-5" pulses and an exact encoder (methods.md 9's sanity
-/// case), with accelerometers.
-fn noise_free(name: &str, duration_s: f64) -> SimParams {
-    let mut p = preset(name).expect("preset");
-    p.seed = 5;
-    p.duration_s = duration_s;
-    p.pulse_weight_arcsec = [1e-5; 3];
-    p.arw_deg_rth = Some([0.0; 3]);
-    p.bias_deg_h = [0.0; 3];
-    p.bias_instability_deg_h = [0.0; 3];
-    p.rrw_deg_h_rth = [0.0; 3];
-    p.temperature_trend = Some(false);
-    p.harmonics = Some(Vec::new());
-    p.rate_ripple = Some(Vec::new());
-    p.sf_error_ppm = [0.0; 3];
-    p.misalignment_arcsec = [0.0; 5];
-    p.bprime_bias_deg_h = [0.0; 3];
-    p.lock_in_deg_s = 0.0;
-    p.sf_run_scatter_ppm = [0.0; 2];
-    p.sf_drift_ppm = 0.0;
-    p.accelerometers = true;
-    p.acc_vrw_ug_rthz = 0.0;
-    p.acc_quantum_m_s = 0.0;
-    p.encoder_noise_deg = 0.0;
-    p.encoder_resolution_deg = 0.0;
-    p
-}
 
 /// The recording through `scale` (to rad) and `compensate` (no calibration).
 fn compensated(rec: Recording) -> Table {
@@ -63,12 +36,6 @@ fn compensated(rec: Recording) -> Table {
 
 fn strapdown(params: &str, input: &Table) -> Result<(Table, Vec<String>), String> {
     run_stage(&factory(), params, std::slice::from_ref(input)).map(|(mut t, w)| (t.remove(0), w))
-}
-
-fn true_attitude(rec: &Recording, t: f64) -> Mat3 {
-    let (s, c) = (rec.inner_angle_deg_at(t) * DEG).sin_cos();
-    let rz = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]];
-    mat_mul(&rot_x(rec.truth.outer_angle_deg_at(t) * DEG), &rz)
 }
 
 /// Largest `|v_E|`, `|v_N|` (m/s) and attitude error (arcsec) of a static run over its rows.

@@ -96,6 +96,8 @@ pub struct SyncParams {
     #[serde(default)]
     pub outer_angle_deg: Option<f64>,
     #[serde(default)]
+    pub outer_output: Option<String>,
+    #[serde(default)]
     pub delay: DelayParam,
     #[serde(default)]
     pub fallback_delay_s: Option<FallbackDelay>,
@@ -142,6 +144,7 @@ pub fn factory() -> TypedFactory<SyncParams> {
             ParamDoc::optional("tilt_deg", "float", "54.7356 (arccos(1/sqrt 3))", "tilt of each gyro input axis from the rotation axis").unit("deg"),
             ParamDoc::optional("azimuths_deg", "[float]", "[0, 120, 240]", "azimuth of each gyro axis about the rotation axis, one per column").unit("deg"),
             ParamDoc::optional("latitude_deg", "float", "file metadata `latitude_deg`; without either no Earth rate is removed (the bias term absorbs it)", "site latitude, for the Earth rate about the axis").unit("deg"),
+            ParamDoc::optional("outer_output", "string", "none", "also compensate the `outer_angle` column with the same delay (both encoders are sampled together) into a column of this name, unwrapped, in deg; for dual-axis motion, where the outer rate changes"),
             ParamDoc::optional("outer_angle_deg", "float", "the `outer_angle` column if present, else 0", "outer-gimbal angle beta, for the Earth rate about the axis").unit("deg"),
             ParamDoc::optional("delay", "\"estimate\" | float", "\"estimate\"", "estimate the delay, or apply this one (seconds; positive: the angle record lags)").unit("s"),
             ParamDoc::optional("fallback_delay_s", "float | \"metadata\"", "none: an unobservable delay is an error", "the delay to apply when the record cannot show it (the table rate never changes: a delay at constant rate is an encoder angle offset), in seconds, or \"metadata\" for the file metadata `turntable_delay_s`; the `delay` result then says `source = given`. At constant rate the delay only shifts the phases of the rotation harmonics, which `harmonic_fit` absorbs, so 0 is a fair choice for noise figures (methods.md 12.5)").unit("s"),
@@ -414,6 +417,41 @@ impl SyncStage {
                 }
             },
         };
+        if let Some(name) = &p.outer_output {
+            let usable = schema
+                .field_with_name(OUTER_ANGLE_COLUMN)
+                .ok()
+                .is_some_and(|f| {
+                    sagnac_engine::schema::unit_of(f)
+                        .and_then(Unit::parse)
+                        .is_some_and(|u| u.kind == Kind::Angle)
+                        && sagnac_engine::schema::NUMERIC.contains(f.data_type())
+                });
+            if !usable {
+                errors.push(
+                    PlanError::invalid(format!(
+                        "outer_output = `{name}` compensates the column `{OUTER_ANGLE_COLUMN}`, but the input has no numeric angle column of that name"
+                    ))
+                    .at_param(Some("outer_output")),
+                );
+            }
+            if p.outer_angle_deg.is_some() {
+                errors.push(
+                    PlanError::invalid(
+                        "outer_output needs the outer angle column; outer_angle_deg replaces it with a fixed angle",
+                    )
+                    .at_param(Some("outer_output")),
+                );
+            }
+            if schema.field_with_name(name).is_ok() || *name == p.output {
+                errors.push(
+                    PlanError::invalid(format!(
+                        "the output already has a column `{name}`; choose another `outer_output`"
+                    ))
+                    .at_param(Some("outer_output")),
+                );
+            }
+        }
         let outer_column = if p.outer_angle_deg.is_some() {
             None
         } else {
@@ -460,6 +498,12 @@ impl SyncStage {
         let mut md = out.metadata().clone();
         md.insert(SOURCE_COLUMN_KEY.to_owned(), self.params.angle.clone());
         fields.push(out.with_metadata(md));
+        if let Some(name) = &self.params.outer_output {
+            let out = field(name, DataType::Float64, Some("deg"));
+            let mut md = out.metadata().clone();
+            md.insert(SOURCE_COLUMN_KEY.to_owned(), OUTER_ANGLE_COLUMN.to_owned());
+            fields.push(out.with_metadata(md));
+        }
         Arc::new(Schema::new_with_metadata(fields, schema.metadata().clone()))
     }
 }
@@ -471,7 +515,7 @@ impl Stage for SyncStage {
         let mut needs = self.params.columns.clone();
         needs.push(self.params.time.clone());
         needs.push(self.params.angle.clone());
-        if r.outer_column.is_some() {
+        if r.outer_column.is_some() || self.params.outer_output.is_some() {
             needs.push(OUTER_ANGLE_COLUMN.to_owned());
         }
         let mut plan = StagePlan::new(vec![
@@ -737,7 +781,35 @@ impl Stage for SyncStage {
         let mut compensated = Vec::new();
         compensate(&time, &table, &local_rate, applied, &mut compensated);
 
-        // Main: the input columns untouched plus the new one, sliced along the input batches.
+        // The outer angle with the same delay: both encoders are sampled together.
+        let outer_col = match &p.outer_output {
+            None => None,
+            Some(_) => {
+                let f = input.schema().field_with_name(OUTER_ANGLE_COLUMN)?;
+                let to_deg = sagnac_engine::schema::unit_of(f)
+                    .and_then(|u| factor(u, "deg").ok())
+                    .ok_or_else(|| StageError::Internal("outer angle unit checked".into()))?;
+                let raw: Vec<f64> = input
+                    .f64_values(OUTER_ANGLE_COLUMN)?
+                    .iter()
+                    .map(|b| b * to_deg)
+                    .collect();
+                if let Some(k) = raw.iter().position(|b| !b.is_finite()) {
+                    return Err(StageError::data(format!(
+                        "`{OUTER_ANGLE_COLUMN}` is not finite at row {k}"
+                    )));
+                }
+                let mut unwrapped = Vec::new();
+                unwrap(&time, &raw, 360.0, &mut unwrapped);
+                let mut outer_rate = Vec::new();
+                central_rate(&time, &unwrapped, 1, &mut outer_rate);
+                let mut out = Vec::new();
+                compensate(&time, &unwrapped, &outer_rate, applied, &mut out);
+                Some(Float64Array::from(out))
+            }
+        };
+
+        // Main: the input columns untouched plus the new ones, sliced along the input batches.
         let main_schema = self.main_schema(input.schema());
         let new_col = Float64Array::from(compensated);
         let compensated: &[f64] = new_col.values();
@@ -746,6 +818,9 @@ impl Stage for SyncStage {
         for b in input.batches() {
             let mut cols = b.columns().to_vec();
             cols.push(Arc::new(new_col.slice(start, b.num_rows())) as ArrayRef);
+            if let Some(o) = &outer_col {
+                cols.push(Arc::new(o.slice(start, b.num_rows())) as ArrayRef);
+            }
             start += b.num_rows();
             batches.push(RecordBatch::try_new(main_schema.clone(), cols)?);
         }
@@ -1086,6 +1161,75 @@ mod tests {
         assert!(!flag(delay, "observable"));
         assert_eq!(value(delay, "applied_delay_s"), Some(0.0));
         assert!(value(delay, "bias_std_deg_h").unwrap().is_finite());
+    }
+
+    #[test]
+    fn the_outer_angle_is_compensated_with_the_same_delay() {
+        // Dual-axis motion (step 3: inner 60, outer 6 deg/s after the rest) with a 1 ms delay
+        // on both encoders: `outer_output` is the true outer angle at the IMU's times, as
+        // `table_angle` is the inner one.
+        let mut p = crate::kernels::simulate::preset("step3").unwrap();
+        p.duration_s = 40.0;
+        p.encoder_resolution_deg = 0.0;
+        p.accelerometers = false;
+        let rec = simulate(&p).unwrap();
+        let truth_outer: Vec<f64> = rec
+            .time
+            .iter()
+            .map(|&t| rec.truth.outer_angle_deg_at(t))
+            .collect();
+        let (raw, _) = recording_table(rec, 4096).unwrap();
+        let (mut scaled, _) = run_stage(
+            &crate::signal::scale::factory(),
+            "columns = [\"gyro_x\", \"gyro_y\", \"gyro_z\"]\nto = \"deg/h\"",
+            &[raw],
+        )
+        .unwrap();
+        let scaled = scaled.remove(0);
+        let (out, _) = run_stage(
+            &factory(),
+            "outer_output = \"outer_table_angle\"",
+            std::slice::from_ref(&scaled),
+        )
+        .unwrap();
+        let f = out[0]
+            .schema()
+            .field_with_name("outer_table_angle")
+            .unwrap()
+            .clone();
+        assert_eq!(
+            f.metadata().get(SOURCE_COLUMN_KEY).map(String::as_str),
+            Some(OUTER_ANGLE_COLUMN)
+        );
+        let got = out[0].f64_values("outer_table_angle").unwrap();
+        let recorded = out[0].f64_values(OUTER_ANGLE_COLUMN).unwrap();
+        // Where the outer axis turns at 6 deg/s the recorded angle lags by 6e-3 deg; the
+        // compensated one is within what the estimated delay's error leaves (microseconds).
+        let (mut worst, mut lag) = (0.0_f64, 0.0_f64);
+        for k in 2000..got.len() - 1 {
+            worst = worst.max((got[k] - truth_outer[k]).abs());
+            let mut d = recorded[k] - truth_outer[k];
+            d -= (d / 360.0).round() * 360.0;
+            lag = lag.max(d.abs());
+        }
+        assert!(lag > 5e-3, "the recorded angle lags: {lag}");
+        assert!(worst < 1e-4, "compensated outer angle off by {worst} deg");
+        // Errors: no outer angle column, a fixed outer angle, a name taken.
+        let keep: Vec<usize> = (0..scaled.schema().fields().len())
+            .filter(|&i| scaled.schema().field(i).name() != OUTER_ANGLE_COLUMN)
+            .collect();
+        let e =
+            run_stage(&factory(), "outer_output = \"b\"", &[scaled.project(&keep)]).unwrap_err();
+        assert!(e.contains("no numeric angle column"), "{e}");
+        let e = run_stage(
+            &factory(),
+            "outer_output = \"b\"\nouter_angle_deg = 0.0",
+            std::slice::from_ref(&scaled),
+        )
+        .unwrap_err();
+        assert!(e.contains("outer_angle_deg replaces it"), "{e}");
+        let e = run_stage(&factory(), "outer_output = \"time\"", &[scaled]).unwrap_err();
+        assert!(e.contains("choose another `outer_output`"), "{e}");
     }
 
     #[test]

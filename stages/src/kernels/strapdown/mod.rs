@@ -35,7 +35,7 @@ pub mod earth;
 pub mod mechanization;
 
 #[cfg(test)]
-mod tests;
+pub(crate) mod tests;
 
 use std::fmt;
 

@@ -11,8 +11,9 @@ fn rot_z(a: f64) -> Mat3 {
     [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
 }
 
-/// A preset with every error off and negligible quantisation (methods.md 9's sanity case).
-fn noise_free(name: &str, duration_s: f64) -> SimParams {
+/// A preset with every error off, negligible quantisation and an exact encoder (methods.md 9's
+/// sanity case), with accelerometers.
+pub(crate) fn noise_free(name: &str, duration_s: f64) -> SimParams {
     let mut p = preset(name).expect("preset");
     p.seed = 7;
     p.duration_s = duration_s;
@@ -34,18 +35,19 @@ fn noise_free(name: &str, duration_s: f64) -> SimParams {
     p.acc_vrw_ug_rthz = 0.0;
     p.acc_quantum_m_s = 0.0;
     p.encoder_noise_deg = 0.0;
+    p.encoder_resolution_deg = 0.0;
     p
 }
 
 /// Body-frame increments of a recording, summed over `group` rows (a record at `fs / group`).
-struct Increments {
-    time: Vec<f64>,
-    dtheta: [Vec<f64>; 3],
-    dv: [Vec<f64>; 3],
-    dt: f64,
+pub(crate) struct Increments {
+    pub time: Vec<f64>,
+    pub dtheta: [Vec<f64>; 3],
+    pub dv: [Vec<f64>; 3],
+    pub dt: f64,
 }
 
-fn increments(rec: &Recording, group: usize) -> Increments {
+pub(crate) fn increments(rec: &Recording, group: usize) -> Increments {
     let cab = transpose(&C_B_A);
     let w = rec.truth.pulse_weight_arcsec;
     let acc = rec.acc.as_ref().expect("accelerometers");
@@ -77,7 +79,7 @@ fn increments(rec: &Recording, group: usize) -> Increments {
     out
 }
 
-fn true_attitude(rec: &Recording, t: f64) -> Mat3 {
+pub(crate) fn true_attitude(rec: &Recording, t: f64) -> Mat3 {
     let beta = rec.truth.outer_angle_deg_at(t) * DEG;
     let theta = rec.inner_angle_deg_at(t) * DEG;
     mat_mul(&rot_x(beta), &rot_z(theta))
