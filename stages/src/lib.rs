@@ -7,12 +7,14 @@
 //! tables and typed parameters.
 
 pub mod columns;
+pub mod estimation;
 pub mod io;
 pub mod kernels;
 pub mod navigation;
 pub mod noise;
 pub mod report;
 pub mod signal;
+pub mod three_step;
 pub mod turntable;
 pub mod units;
 
@@ -35,6 +37,17 @@ pub fn register_all(registry: &mut Registry) -> Result<(), DuplicateStage> {
     registry.register(turntable::scale_factor::factory())?;
     registry.register(turntable::compensate::factory())?;
     registry.register(navigation::strapdown::factory())?;
+    registry.register(estimation::rls::factory())?;
+    registry.register(three_step::velocity::factory(
+        three_step::velocity::Step::One,
+    ))?;
+    registry.register(three_step::velocity::factory(
+        three_step::velocity::Step::Three,
+    ))?;
+    registry.register(three_step::rate::factory(three_step::rate::RateStep::Two))?;
+    registry.register(three_step::rate::factory(
+        three_step::rate::RateStep::ThreeB,
+    ))?;
     registry.register(noise::allan::factory())?;
     registry.register(noise::allan_fit::factory())?;
     registry.register(report::compare::factory())?;

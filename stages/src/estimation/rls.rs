@@ -1,0 +1,522 @@
+//! `rls`: recursive least squares of named states from measurement columns and their
+//! regressor columns ([`crate::kernels::rls`], methods.md 3.0), one update per used row:
+//! `z_k = H_k x + v_k` with `z_k` the row's measurement columns, row `a` of `H_k` the row's
+//! regressor columns of measurement `a`, and `v_k` independent with the given noise std.
+//!
+//! What the stage decides that the kernel cannot:
+//! * Which rows: every `decimate`-th row by row index (rows 0, k, 2k, ...), of those only the
+//!   ones where the `where` column is true (null counts as false). Counting by row index keeps
+//!   the used rows on a regular grid whatever `where` selects.
+//! * Non-finite values in a used row (time, a measurement or a regressor) are a run-time error
+//!   naming the column and the row, not a skip: a NaN regressor means something upstream
+//!   failed, and an estimate that silently left rows out would not say so. Rows that are
+//!   expected to be bad are left out with `where`.
+//! * Observability: a state whose information (`1 - (std / prior)^2`, the fraction of its
+//!   prior variance the data removed) is below 0.01 is reported in a warning: its estimate is
+//!   the prior's. With forgetting, a state the recent data do not excite has its variance grow
+//!   by `1 / lambda` per update, and its information can fall below zero.
+
+use std::collections::BTreeSet;
+use std::sync::Arc;
+
+use arrow::array::{Array, ArrayRef, AsArray, BooleanArray, Float64Array, StringArray};
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use sagnac_engine::column::F64Column;
+use sagnac_engine::schema::{field, require_column, unit_of};
+use sagnac_engine::{
+    CreateCtx, ExecCtx, Needs, ParamDoc, ParamError, PlanError, PortDoc, Stage, StageDoc,
+    StageError, StagePlan, Table, TypedFactory,
+};
+use serde::Deserialize;
+
+use crate::kernels::rls::{Rls, RlsScratch};
+
+/// Below this information a state counts as not observable (the data removed less than 1 %
+/// of its prior variance).
+const OBSERVABLE_INFORMATION: f64 = 0.01;
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StateParams {
+    pub name: String,
+    #[serde(default)]
+    pub unit: String,
+    /// Prior std, in `unit`.
+    pub prior: f64,
+    #[serde(default)]
+    pub initial: f64,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MeasurementParams {
+    pub column: String,
+    /// Noise std, in the column's unit.
+    pub noise: f64,
+    /// One column per state; default `"{column}.{state}"`.
+    #[serde(default)]
+    pub regressors: Option<Vec<String>>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RlsParams {
+    pub states: Vec<StateParams>,
+    pub measurements: Vec<MeasurementParams>,
+    #[serde(default = "default_forgetting")]
+    pub forgetting: f64,
+    #[serde(default = "default_time")]
+    pub time: String,
+    #[serde(default = "default_decimate")]
+    pub decimate: usize,
+    #[serde(default, rename = "where")]
+    pub filter: Option<String>,
+}
+
+fn default_forgetting() -> f64 {
+    1.0
+}
+fn default_time() -> String {
+    "time".into()
+}
+fn default_decimate() -> usize {
+    1
+}
+
+/// The default regressor column of measurement `column` for state `state`.
+pub fn default_regressor(column: &str, state: &str) -> String {
+    format!("{column}.{state}")
+}
+
+pub fn factory() -> TypedFactory<RlsParams> {
+    let doc = StageDoc {
+        kind: "rls".into(),
+        summary: "Recursive least squares (methods.md 3.0, paper Eq. 12) of named states from measurement columns and their regressor columns: one update per used row with the row's measurements z, regressors H (one column per measurement and state) and the given noise; prior x0 = initial, P0 = diag(prior^2); forgetting factor lambda (an effective window of 1/(1-lambda) rows); Joseph-form covariance update. Non-finite values in a used row are an error (leave such rows out with `where`); a state the data leave with less than 1 % of its prior variance removed is reported as not observable.".into(),
+        params: vec![
+            ParamDoc::required("states", "[{ name, unit, prior, initial }]", "the unknowns: `name`, `unit` (text for the outputs, default \"\"), `prior` (prior std in that unit, > 0; a generous bound, not a huge number: the covariance form loses digits to a prior far wider than the data, 7e-11 of relative precision at 1.4e5 times the final std and 1e-7 at 5e6 in the kernel's test), `initial` (prior mean, default 0)"),
+            ParamDoc::required("measurements", "[{ column, noise, regressors }]", "the measured columns (Float64): `column`, `noise` (std in the column's unit, > 0), `regressors` (one Float64 column per state, in the order of `states`; default `\"<column>.<state>\"`, e.g. `v_e.dK_z`)"),
+            ParamDoc::optional("forgetting", "float", "1", "forgetting factor lambda in (0, 1]; 1 = ordinary least squares over all used rows"),
+            ParamDoc::optional("time", "string", "\"time\"", "the time column (Float64), copied to the history and residuals"),
+            ParamDoc::optional("decimate", "integer", "1", "use rows 0, k, 2k, ... (by row index)"),
+            ParamDoc::optional("where", "string", "(all rows)", "a Boolean column: use only rows where it is true (null = false)"),
+        ],
+        inputs: vec![PortDoc::new("in", "a table with the time, the measurement and the regressor columns (Float64)")],
+        optional_inputs: 0,
+        outputs: vec![
+            PortDoc::new("estimate", "one row per state: `parameter`, `value`, `std`, `prior_std` (in the state's unit), `unit`, `information` (1 - (std/prior_std)^2: the fraction of the prior variance the data removed; 0 = the data say nothing, negative = forgetting let the variance grow past the prior)"),
+            PortDoc::new("history", "one row per update: `time`, then for every state `<name>` and `<name>_std` (state's unit) after the update (the convergence curves)"),
+            PortDoc::new("residuals", "one row per update: `time`, then for every measurement the innovation z - H x before the update (named like the measurement column, same unit) and its predicted std `<column>_std`, sqrt of the diagonal of H P H^T / lambda + R"),
+        ],
+        example: "[stages.fit]\ntype = \"rls\"\ninputs = [\"sens\"]\nparams = { states = [{ name = \"dK_z\", unit = \"ppm\", prior = 100.0 }, { name = \"eps_z\", unit = \"deg/h\", prior = 0.1 }], measurements = [{ column = \"v_e\", noise = 1e-3 }, { column = \"v_n\", noise = 1e-3 }], decimate = 20 }\n".into(),
+    };
+    TypedFactory::new(doc, |p: RlsParams, _ctx: &CreateCtx| {
+        RlsStage::new(p).map(|s| Box::new(s) as Box<dyn Stage>)
+    })
+}
+
+#[derive(Debug)]
+pub struct RlsStage {
+    params: RlsParams,
+    /// Regressor columns, `[measurement][state]`.
+    regressors: Vec<Vec<String>>,
+}
+
+/// The names of `names` already used before them, as `(index, name)`.
+fn duplicates(names: &[String]) -> Vec<(usize, String)> {
+    let mut seen = BTreeSet::new();
+    names
+        .iter()
+        .enumerate()
+        .filter(|(_, n)| !seen.insert(n.as_str()))
+        .map(|(i, n)| (i, n.clone()))
+        .collect()
+}
+
+impl RlsStage {
+    fn new(p: RlsParams) -> Result<Self, Vec<ParamError>> {
+        let mut errors = Vec::new();
+        let positive = |v: f64| v.is_finite() && v > 0.0;
+        if p.states.is_empty() {
+            errors.push(ParamError::new("states", "needs at least one state"));
+        }
+        for (i, s) in p.states.iter().enumerate() {
+            if s.name.is_empty() {
+                errors.push(ParamError::new(
+                    format!("states[{i}].name"),
+                    "must not be empty",
+                ));
+            }
+            if !positive(s.prior) {
+                errors.push(ParamError::new(
+                    format!("states[{i}].prior"),
+                    format!(
+                        "{}: the prior std must be positive and finite (in the state's unit)",
+                        s.prior
+                    ),
+                ));
+            }
+            if !s.initial.is_finite() {
+                errors.push(ParamError::new(
+                    format!("states[{i}].initial"),
+                    "must be finite",
+                ));
+            }
+        }
+        // The history holds `time`, every state and its `_std`: those names must differ.
+        let mut history = vec!["time".to_owned()];
+        for s in &p.states {
+            history.push(s.name.clone());
+            history.push(format!("{}_std", s.name));
+        }
+        let mut reported = BTreeSet::new();
+        for (k, name) in duplicates(&history) {
+            if !reported.insert((k - 1) / 2) {
+                continue;
+            }
+            errors.push(ParamError::new(
+                format!("states[{}].name", (k - 1) / 2),
+                format!(
+                    "`{name}` would name two columns of the history table (`time`, then each state and `<state>_std`)"
+                ),
+            ));
+        }
+        if p.measurements.is_empty() {
+            errors.push(ParamError::new(
+                "measurements",
+                "needs at least one measurement",
+            ));
+        }
+        let mut regressors = Vec::new();
+        for (a, m) in p.measurements.iter().enumerate() {
+            if !positive(m.noise) {
+                errors.push(ParamError::new(
+                    format!("measurements[{a}].noise"),
+                    format!(
+                        "{}: the noise std must be positive and finite (in the column's unit)",
+                        m.noise
+                    ),
+                ));
+            }
+            match &m.regressors {
+                Some(r) if r.len() != p.states.len() => errors.push(ParamError::new(
+                    format!("measurements[{a}].regressors"),
+                    format!(
+                        "{} columns for {} states: give one per state, in the order of `states`",
+                        r.len(),
+                        p.states.len()
+                    ),
+                )),
+                Some(r) => regressors.push(r.clone()),
+                None => regressors.push(
+                    p.states
+                        .iter()
+                        .map(|s| default_regressor(&m.column, &s.name))
+                        .collect(),
+                ),
+            }
+        }
+        let mut residuals = vec!["time".to_owned()];
+        for m in &p.measurements {
+            residuals.push(m.column.clone());
+            residuals.push(format!("{}_std", m.column));
+        }
+        let mut reported = BTreeSet::new();
+        for (k, name) in duplicates(&residuals) {
+            if !reported.insert((k - 1) / 2) {
+                continue;
+            }
+            errors.push(ParamError::new(
+                format!("measurements[{}].column", (k - 1) / 2),
+                format!(
+                    "`{name}` would name two columns of the residuals table (`time`, then each measurement and `<column>_std`)"
+                ),
+            ));
+        }
+        if !(p.forgetting > 0.0 && p.forgetting <= 1.0) {
+            errors.push(ParamError::new(
+                "forgetting",
+                format!("{}: must be in (0, 1]", p.forgetting),
+            ));
+        }
+        if p.decimate == 0 {
+            errors.push(ParamError::new("decimate", "must be at least 1"));
+        }
+        if !errors.is_empty() {
+            return Err(errors);
+        }
+        Ok(Self {
+            params: p,
+            regressors,
+        })
+    }
+
+    /// Checks the input schema, every problem at once; returns the units of the time and
+    /// measurement columns.
+    fn layout(&self, schema: &Schema) -> Result<Units, PlanError> {
+        let p = &self.params;
+        let mut errors = Vec::new();
+        let f64_only = &[DataType::Float64];
+        let unit = |name: &str, param: &str, errors: &mut Vec<PlanError>| match require_column(
+            schema,
+            name,
+            f64_only,
+            Some(param),
+        ) {
+            Ok(f) => unit_of(f).map(str::to_owned),
+            Err(e) => {
+                errors.push(e);
+                None
+            }
+        };
+        let time = unit(&p.time, "time", &mut errors);
+        let mut measurements = Vec::new();
+        for (a, m) in p.measurements.iter().enumerate() {
+            measurements.push(unit(
+                &m.column,
+                &format!("measurements[{a}].column"),
+                &mut errors,
+            ));
+            for (j, c) in self.regressors[a].iter().enumerate() {
+                if m.regressors.is_some() {
+                    unit(
+                        c,
+                        &format!("measurements[{a}].regressors[{j}]"),
+                        &mut errors,
+                    );
+                } else if schema.field_with_name(c).is_err() {
+                    // The name was never written in the recipe: say where it comes from.
+                    errors.push(
+                        PlanError::invalid(format!(
+                            "missing column `{c}`: the regressor of measurement `{}` for state `{}` (default name `<column>.<state>`; `regressors` names other columns); available: {}",
+                            m.column,
+                            p.states[j].name,
+                            schema
+                                .fields()
+                                .iter()
+                                .map(|f| f.name().as_str())
+                                .collect::<Vec<_>>()
+                                .join(", ")
+                        ))
+                        .at_param(Some(&format!("measurements[{a}]"))),
+                    );
+                } else {
+                    unit(c, &format!("measurements[{a}]"), &mut errors);
+                }
+            }
+        }
+        if let Some(w) = &p.filter
+            && let Err(e) = require_column(schema, w, &[DataType::Boolean], Some("where"))
+        {
+            errors.push(e);
+        }
+        PlanError::collect(errors)?;
+        Ok(Units { time, measurements })
+    }
+
+    fn needed_columns(&self) -> Vec<String> {
+        let p = &self.params;
+        let mut cols = vec![p.time.clone()];
+        cols.extend(p.measurements.iter().map(|m| m.column.clone()));
+        cols.extend(self.regressors.iter().flatten().cloned());
+        cols.extend(p.filter.iter().cloned());
+        let mut seen = BTreeSet::new();
+        cols.retain(|c| seen.insert(c.clone()));
+        cols
+    }
+
+    fn schemas(&self, units: &Units) -> Vec<SchemaRef> {
+        let p = &self.params;
+        let f64_field = |name: &str, unit: Option<&str>| field(name, DataType::Float64, unit);
+        let estimate = Schema::new(vec![
+            Field::new("parameter", DataType::Utf8, false),
+            f64_field("value", None),
+            f64_field("std", None),
+            f64_field("prior_std", None),
+            Field::new("unit", DataType::Utf8, false),
+            f64_field("information", None),
+        ]);
+        let time = f64_field("time", units.time.as_deref());
+        let mut history = vec![time.clone()];
+        for s in &p.states {
+            let unit = (!s.unit.is_empty()).then_some(s.unit.as_str());
+            history.push(f64_field(&s.name, unit));
+            history.push(f64_field(&format!("{}_std", s.name), unit));
+        }
+        let mut residuals = vec![time];
+        for (m, unit) in p.measurements.iter().zip(&units.measurements) {
+            residuals.push(f64_field(&m.column, unit.as_deref()));
+            residuals.push(f64_field(&format!("{}_std", m.column), unit.as_deref()));
+        }
+        vec![
+            Arc::new(estimate),
+            Arc::new(Schema::new(history)),
+            Arc::new(Schema::new(residuals)),
+        ]
+    }
+}
+
+/// Units of the input columns the outputs copy.
+struct Units {
+    time: Option<String>,
+    measurements: Vec<Option<String>>,
+}
+
+/// The first non-finite value of a used row, as the error naming its column and row.
+fn not_finite(column: &str, row: usize, value: f64, time: f64) -> StageError {
+    let at = if time.is_finite() {
+        format!(" (t = {time})")
+    } else {
+        String::new()
+    };
+    StageError::data(format!(
+        "`{column}` is {value} at row {row}{at}: every used row must be finite; leave such rows out with `where`"
+    ))
+}
+
+impl Stage for RlsStage {
+    fn plan(&self, inputs: &[SchemaRef]) -> Result<StagePlan, PlanError> {
+        let units = self.layout(&inputs[0])?;
+        Ok(StagePlan::new(self.schemas(&units))
+            .needs(vec![Needs::Columns {
+                columns: self.needed_columns(),
+                passthrough: false,
+            }])
+            .whole_series())
+    }
+
+    fn run(&self, inputs: &[Table], ctx: &ExecCtx) -> Result<Vec<Table>, StageError> {
+        let input = &inputs[0];
+        let p = &self.params;
+        let units = self
+            .layout(input.schema())
+            .map_err(|e| StageError::Internal(e.to_string()))?;
+        let (n, m) = (p.states.len(), p.measurements.len());
+        let time = input.f64_column(&p.time)?;
+        let z_cols: Vec<F64Column> = p
+            .measurements
+            .iter()
+            .map(|c| input.f64_column(&c.column))
+            .collect::<Result<_, _>>()?;
+        // Row-major like H: measurement a, state j at a * n + j.
+        let h_cols: Vec<F64Column> = self
+            .regressors
+            .iter()
+            .flatten()
+            .map(|c| input.f64_column(c))
+            .collect::<Result<_, _>>()?;
+        let h_names: Vec<&String> = self.regressors.iter().flatten().collect();
+        let mask: Option<BooleanArray> = match &p.filter {
+            Some(w) => Some(input.column(w)?.as_boolean().clone()),
+            None => None,
+        };
+        let initial: Vec<f64> = p.states.iter().map(|s| s.initial).collect();
+        let prior: Vec<f64> = p.states.iter().map(|s| s.prior).collect();
+        let r: Vec<f64> = p.measurements.iter().map(|c| c.noise * c.noise).collect();
+        let mut rls = Rls::new(&initial, &prior, p.forgetting)
+            .map_err(|e| StageError::Internal(e.to_string()))?;
+        let mut scratch = RlsScratch::new(n, m);
+        let (mut h, mut z) = (vec![0.0; m * n], vec![0.0; m]);
+
+        let rows = input.num_rows();
+        let mut hist_time = Vec::new();
+        let mut hist: Vec<Vec<f64>> = vec![Vec::new(); 2 * n];
+        let mut res: Vec<Vec<f64>> = vec![Vec::new(); 2 * m];
+        for k in (0..rows).step_by(p.decimate) {
+            if let Some(mask) = &mask
+                && !(mask.is_valid(k) && mask.value(k))
+            {
+                continue;
+            }
+            let t = time[k];
+            if !t.is_finite() {
+                return Err(not_finite(&p.time, k, t, t));
+            }
+            for (a, col) in z_cols.iter().enumerate() {
+                z[a] = col[k];
+                if !z[a].is_finite() {
+                    return Err(not_finite(&p.measurements[a].column, k, z[a], t));
+                }
+            }
+            for (i, col) in h_cols.iter().enumerate() {
+                h[i] = col[k];
+                if !h[i].is_finite() {
+                    return Err(not_finite(h_names[i], k, h[i], t));
+                }
+            }
+            rls.update(&h, &z, &r, &mut scratch)
+                .map_err(|e| StageError::data(format!("row {k} (t = {t}): {e}")))?;
+            hist_time.push(t);
+            for j in 0..n {
+                hist[2 * j].push(rls.x()[j]);
+                hist[2 * j + 1].push(rls.std(j));
+            }
+            for a in 0..m {
+                res[2 * a].push(scratch.innovation()[a]);
+                res[2 * a + 1].push(scratch.innovation_variance()[a].sqrt());
+            }
+        }
+        let used = hist_time.len();
+        let taken = if p.decimate == 1 {
+            "every row".to_owned()
+        } else {
+            format!("one row in {}", p.decimate)
+        };
+        if used == 0 {
+            return Err(StageError::data(match &p.filter {
+                Some(w) => format!(
+                    "no row to estimate from: `{w}` is false or null on all {} rows taken ({taken} of {rows})",
+                    rows.div_ceil(p.decimate)
+                ),
+                None => "the input has no rows".to_owned(),
+            }));
+        }
+        ctx.note(format!(
+            "{used} updates of {m} measurement{} from {rows} rows ({taken}{})",
+            if m == 1 { "" } else { "s" },
+            p.filter
+                .as_ref()
+                .map_or_else(String::new, |w| format!(", where `{w}` is true")),
+        ));
+
+        let std: Vec<f64> = (0..n).map(|j| rls.std(j)).collect();
+        let information: Vec<f64> = std
+            .iter()
+            .zip(&prior)
+            .map(|(s, p0)| 1.0 - (s / p0).powi(2))
+            .collect();
+        for (s, info) in p.states.iter().zip(&information) {
+            if *info < OBSERVABLE_INFORMATION {
+                ctx.warn(format!(
+                    "state `{}` is not observable in these data: information {info:.4} (the data removed {:.2} % of its prior variance), so its estimate is its prior's",
+                    s.name,
+                    100.0 * info
+                ));
+            }
+        }
+
+        let schemas = self.schemas(&units);
+        let col = |v: Vec<f64>| -> ArrayRef { Arc::new(Float64Array::from(v)) };
+        let estimate: Vec<ArrayRef> = vec![
+            Arc::new(StringArray::from_iter_values(
+                p.states.iter().map(|s| s.name.as_str()),
+            )),
+            col(rls.x().to_vec()),
+            col(std),
+            col(prior.clone()),
+            Arc::new(StringArray::from_iter_values(
+                p.states.iter().map(|s| s.unit.as_str()),
+            )),
+            col(information),
+        ];
+        let history: Vec<ArrayRef> = std::iter::once(hist_time.clone())
+            .chain(hist)
+            .map(col)
+            .collect();
+        let residuals: Vec<ArrayRef> = std::iter::once(hist_time).chain(res).map(col).collect();
+        Ok(vec![
+            Table::from_columns(schemas[0].clone(), &estimate, ctx.batch_rows)?,
+            Table::from_columns(schemas[1].clone(), &history, ctx.batch_rows)?,
+            Table::from_columns(schemas[2].clone(), &residuals, ctx.batch_rows)?,
+        ])
+    }
+}

@@ -1,0 +1,633 @@
+//! `calib_step2` and `calib_step3b`: the rate-domain steps of the three-step calibration
+//! (methods.md 3.2 and 3.3, step 3b). The compensated increments against the increments the
+//! turntable's delay-compensated angles explain ([`crate::kernels::rate_regressors`]), block
+//! means as rates in deg/h: columns `r_x`, `r_y` (and `r_z` in step 3b) and
+//! `r_<axis>.<parameter>` (deg/h per unit), `rls`'s default regressor names.
+//!
+//! Why the rate domain: the x and y biases are modulated by the inner rotation and stay
+//! invisible in velocity (their attitude effect is `eps / Omega`, 1e-7 rad); the scale factors
+//! and misalignments the outer motion excites reach the velocity only at the inner rate's
+//! frequencies, below the noise there (methods.md 3.2, 3.3). In rate they are plain regressions.
+//! The price is the turntable: its angles must be right, and a residual delay is an angle
+//! error of rate x delay (22 deg/h at 60 and 6 deg/s for 1 ms), so the inner angle should be
+//! `sync`'s output; `inner_offset` takes up what is left of the delay and the encoder's zero.
+//!
+//! The checks of the step's motion are those of the velocity steps: step 2 reuses the step-1
+//! record (outer axis locked), step 3b the step-3 one (outer axis turning).
+
+use std::f64::consts::TAU;
+use std::sync::Arc;
+
+use arrow::array::{ArrayRef, Float64Array};
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use sagnac_engine::schema::{field, require_column, sample_rate};
+use sagnac_engine::{
+    CreateCtx, ExecCtx, Needs, ParamDoc, ParamError, PlanError, PortDoc, Stage, StageDoc,
+    StageError, StagePlan, Table, TypedFactory,
+};
+use serde::Deserialize;
+
+use crate::columns::unit_in;
+use crate::io::read::ASSUMED_SCHEMA_KEY;
+use crate::kernels::angle::unwrap_in_place;
+use crate::kernels::gap_fill::grid_map;
+use crate::kernels::rate_regressors::{
+    RATE_PARAMETERS, RateParameter, rate_parameter, rate_regressors,
+};
+use crate::kernels::simulate::geometry::{DEG_PER_H, earth_rate_enu};
+use crate::navigation::setup::{AngleSource, LATITUDE_KEY, default_outer};
+use crate::signal::sync::SOURCE_COLUMN_KEY;
+use crate::units::Kind;
+
+/// Which step a stage is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RateStep {
+    Two,
+    ThreeB,
+}
+
+/// See `velocity.rs`: a locked outer axis moves by its encoder's resolution, and a degree is
+/// no longer the step's motion.
+const LOCKED_DEG: f64 = 1.0;
+/// Step 3b's outer axis must turn by a quarter turn at least: the x and y gyros' rates from
+/// the outer motion change sign with `cos theta` only if `theta` turns, and the outer motion
+/// must make `omega_x` large for the whole regression to be conditioned.
+const OUTER_TURN_DEG: f64 = 90.0;
+/// A block is used only if neither table rate changes across it by more than this, deg/s
+/// (the second half's mean rate against the first half's). Why: while a rate changes at
+/// `alpha`, a residual delay `d_tau` of the angles is a rate error `alpha d_tau`; `sync` leaves
+/// microseconds, so keeping that below 0.001 deg/h needs `alpha` below about 0.03 deg/s^2, a
+/// change of 0.015 deg/s over a 1-s block. The threshold sits there, 30 times above what the
+/// encoder's 1e-4 deg resolution makes of half-block rates and 15 times above a precision
+/// table's rate stability (1e-5 of 60 deg/s, methods.md 12.10). Spin-ups, reversals and stops
+/// are left out; what they would add is only what the delay and the in-row rate change distort.
+const STEADY_DEG_S: f64 = 0.01;
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RateStepParams {
+    #[serde(default)]
+    pub parameters: Option<Vec<String>>,
+    #[serde(default = "default_gyros")]
+    pub columns: Vec<String>,
+    #[serde(default = "default_time")]
+    pub time: String,
+    #[serde(default)]
+    pub inner_angle: Option<String>,
+    #[serde(default)]
+    pub outer_angle: Option<AngleSource>,
+    #[serde(default)]
+    pub latitude_deg: Option<f64>,
+    #[serde(default = "default_block")]
+    pub block_s: f64,
+}
+
+fn default_gyros() -> Vec<String> {
+    ["dtheta_x", "dtheta_y", "dtheta_z"]
+        .map(String::from)
+        .to_vec()
+}
+fn default_time() -> String {
+    "time".into()
+}
+fn default_block() -> f64 {
+    1.0
+}
+
+/// The parameters a step estimates by default.
+pub fn default_parameters(step: RateStep) -> &'static [&'static str] {
+    match step {
+        // methods.md 3.2, b-frame form: the biases, the residual tilts toward z (whose balanced
+        // +- rotation keeps them orthogonal to the biases), and the first harmonics for a base
+        // azimuth or level error.
+        RateStep::Two => &[
+            "eps_x", "eps_y", "gamma_xz", "gamma_yz", "c1_x", "s1_x", "c1_y", "s1_y",
+        ],
+        // methods.md 3.3b: the five, the inner-angle offset fixed by the x gyro (gamma_xy = 0
+        // defines the frame), and the bias residuals.
+        RateStep::ThreeB => &[
+            "dK_x",
+            "dK_y",
+            "gamma_yx",
+            "gamma_zx",
+            "gamma_zy",
+            "inner_offset",
+            "eps_x",
+            "eps_y",
+            "eps_z",
+        ],
+    }
+}
+
+fn kind(step: RateStep) -> &'static str {
+    match step {
+        RateStep::Two => "calib_step2",
+        RateStep::ThreeB => "calib_step3b",
+    }
+}
+
+fn axes(step: RateStep) -> &'static [&'static str] {
+    match step {
+        RateStep::Two => &["r_x", "r_y"],
+        RateStep::ThreeB => &["r_x", "r_y", "r_z"],
+    }
+}
+
+pub fn factory(step: RateStep) -> TypedFactory<RateStepParams> {
+    let what = match step {
+        RateStep::Two => {
+            "Step 2 of the three-step calibration (methods.md 3.2) on the step-1 record: the x and y biases and the residual tilts toward z in the rate domain"
+        }
+        RateStep::ThreeB => {
+            "Step 3b (methods.md 3.3, rate domain) on the step-3 record: the x and y scale factors and the misalignments gamma_yx, gamma_zx, gamma_zy, which the velocity domain cannot separate"
+        }
+    };
+    let names: Vec<&str> = RATE_PARAMETERS.iter().map(|(n, _, _)| *n).collect();
+    let defaults = default_parameters(step);
+    let doc = StageDoc {
+        kind: kind(step).into(),
+        summary: format!(
+            "{what}. Measurements and regressors for `rls`: block means of the compensated b-frame rates minus the rates the turntable's angles explain (body rate of C_b^n = R_x(beta) R_z(theta) plus the Earth rate), {} (deg/h), and r_<axis>.<parameter> (deg/h per ppm, arcsec or deg/h). Rows after lost rows are left out.",
+            axes(step).join(", ")
+        ),
+        params: vec![
+            ParamDoc::optional(
+                "parameters",
+                "[string]",
+                &format!("{defaults:?}"),
+                &format!("any of {}", names.join(", ")),
+            ),
+            ParamDoc::optional(
+                "columns",
+                "[string]",
+                "[\"dtheta_x\", \"dtheta_y\", \"dtheta_z\"]",
+                "the compensated b-frame angle increments (after `compensate`)",
+            ),
+            ParamDoc::optional("time", "string", "\"time\"", "the time column"),
+            ParamDoc::optional(
+                "inner_angle",
+                "string",
+                "`table_angle` if present (sync's delay-compensated angle), else `inner_angle` with a warning",
+                "theta (any angle unit, wrapped or not)",
+            ),
+            ParamDoc::optional(
+                "outer_angle",
+                "string | float",
+                "`outer_table_angle` if present (sync's `outer_output`), else `outer_angle`",
+                "beta: a column (any angle unit) or a fixed angle for a locked axis (step 2 only)",
+            )
+            .unit("deg"),
+            ParamDoc::optional(
+                "latitude_deg",
+                "float",
+                "file metadata `latitude_deg`",
+                "site latitude, for the Earth rate",
+            )
+            .unit("deg"),
+            ParamDoc::optional(
+                "block_s",
+                "float",
+                "1",
+                "block length of the means; a whole number of samples",
+            )
+            .unit("s"),
+        ],
+        inputs: vec![PortDoc::new(
+            "in",
+            "a step recording after `sync` and `compensate`: b-frame increments, time, the turntable angles; schema metadata `sample_rate_hz`",
+        )],
+        optional_inputs: 0,
+        outputs: vec![PortDoc::new(
+            "main",
+            "one row per block: `time` (s, the block's last row), the residual rates and their regressors, `rows` (rows averaged)",
+        )],
+        example: format!(
+            "[stages.rate]\ntype = \"{}\"\ninputs = [\"comp\"]\n",
+            kind(step)
+        ),
+    };
+    TypedFactory::new(doc, move |p: RateStepParams, _ctx: &CreateCtx| {
+        let mut errors = Vec::new();
+        let list: Vec<String> = p
+            .parameters
+            .clone()
+            .unwrap_or_else(|| defaults.iter().map(|s| (*s).to_owned()).collect());
+        let mut params = Vec::new();
+        for (i, name) in list.iter().enumerate() {
+            match rate_parameter(name) {
+                Some((q, _)) if params.contains(&q) => errors.push(ParamError::new(
+                    "parameters",
+                    format!("`{name}` is listed twice"),
+                )),
+                Some((q, _)) => params.push(q),
+                None => errors.push(ParamError::new(
+                    "parameters",
+                    format!(
+                        "parameters[{i}] = `{name}` is not one of {}",
+                        names.join(", ")
+                    ),
+                )),
+            }
+        }
+        if list.is_empty() {
+            errors.push(ParamError::new(
+                "parameters",
+                "needs at least one parameter",
+            ));
+        }
+        if p.columns.len() != 3 {
+            errors.push(ParamError::new(
+                "columns",
+                "needs the three gyro increment columns",
+            ));
+        }
+        if step == RateStep::ThreeB && matches!(p.outer_angle, Some(AngleSource::Fixed(_))) {
+            errors.push(ParamError::new(
+                "outer_angle",
+                "step 3b needs the outer axis to turn: give the outer angle as a column",
+            ));
+        }
+        if let Some(AngleSource::Fixed(b)) = p.outer_angle
+            && !b.is_finite()
+        {
+            errors.push(ParamError::new("outer_angle", "must be finite"));
+        }
+        if let Some(l) = p.latitude_deg
+            && !(l > -90.0 && l < 90.0)
+        {
+            errors.push(ParamError::new("latitude_deg", "must be in (-90, 90)"));
+        }
+        if !(p.block_s.is_finite() && p.block_s > 0.0) {
+            errors.push(ParamError::new("block_s", "must be positive"));
+        }
+        if !errors.is_empty() {
+            return Err(errors);
+        }
+        Ok(Box::new(RateStepStage {
+            step,
+            names: list,
+            params,
+            p,
+        }) as Box<dyn Stage>)
+    })
+}
+
+#[derive(Debug)]
+pub struct RateStepStage {
+    step: RateStep,
+    names: Vec<String>,
+    params: Vec<RateParameter>,
+    p: RateStepParams,
+}
+
+/// What planning found.
+struct Layout {
+    fs: f64,
+    block: usize,
+    gyro_factor: [f64; 3],
+    inner: String,
+    inner_to_rad: f64,
+    /// The outer angle column and its factor to rad, or the fixed angle in rad.
+    outer: Result<(String, f64), f64>,
+    latitude_deg: f64,
+    warnings: Vec<String>,
+}
+
+impl RateStepStage {
+    fn layout(&self, schema: &Schema) -> Result<Layout, PlanError> {
+        let p = &self.p;
+        let mut errors = Vec::new();
+        let mut warnings = Vec::new();
+        let fs = sample_rate(schema).filter(|f| f.is_finite() && *f > 0.0);
+        if fs.is_none() {
+            errors.push(PlanError::invalid(
+                "the input has no sample rate (schema metadata `sample_rate_hz`)",
+            ));
+        }
+        let mut block = 1;
+        if let Some(fs) = fs {
+            let rows = p.block_s * fs;
+            if rows.round() < 1.0 || (rows - rows.round()).abs() > 1e-6 * rows {
+                errors.push(
+                    PlanError::invalid(format!(
+                        "block_s = {}: not a whole number of samples at {fs} Hz",
+                        p.block_s
+                    ))
+                    .at_param(Some("block_s")),
+                );
+            } else {
+                block = rows.round() as usize;
+            }
+        }
+        let mut gyro_factor = [f64::NAN; 3];
+        for (i, c) in p.columns.iter().enumerate() {
+            let param = format!("columns[{i}]");
+            match require_column(schema, c, &[DataType::Float64], Some(&param)) {
+                Ok(f) => match unit_in(f, &[Kind::Angle], &param) {
+                    Ok(u) => gyro_factor[i] = u.si,
+                    Err(e) => errors.push(e),
+                },
+                Err(e) => errors.push(e),
+            }
+        }
+        if let Err(e) = require_column(schema, &p.time, &[DataType::Float64], Some("time")) {
+            errors.push(e);
+        }
+        let inner = p.inner_angle.clone().unwrap_or_else(|| {
+            if schema.field_with_name("table_angle").is_ok() {
+                "table_angle".into()
+            } else {
+                "inner_angle".into()
+            }
+        });
+        let mut inner_to_rad = f64::NAN;
+        match require_column(schema, &inner, &[DataType::Float64], Some("inner_angle")) {
+            Ok(f) => {
+                if !f.metadata().contains_key(SOURCE_COLUMN_KEY) {
+                    warnings.push(format!(
+                        "`{inner}` is not delay-compensated (not sync's output): a turntable delay tau leaves a residual of rate x tau in the x and y rates (22 deg/h at 60 and 6 deg/s for 1 ms); `inner_offset` takes up only its constant part"
+                    ));
+                }
+                match unit_in(f, &[Kind::Angle], "inner_angle") {
+                    Ok(u) => inner_to_rad = u.si,
+                    Err(e) => errors.push(e),
+                }
+            }
+            Err(e) => errors.push(e),
+        }
+        let outer = match &p
+            .outer_angle
+            .clone()
+            .unwrap_or_else(|| default_outer(schema))
+        {
+            AngleSource::Fixed(b) => Err(b.to_radians()),
+            AngleSource::Column(c) => {
+                match require_column(schema, c, &[DataType::Float64], Some("outer_angle")) {
+                    Ok(f) => match unit_in(f, &[Kind::Angle], "outer_angle") {
+                        Ok(u) => Ok((c.clone(), u.si)),
+                        Err(e) => {
+                            errors.push(e);
+                            Ok((c.clone(), f64::NAN))
+                        }
+                    },
+                    Err(_) => {
+                        errors.push(
+                            PlanError::invalid(format!(
+                                "{} needs the outer-gimbal angle: the input has no column `{c}`; give `outer_angle` as a column{}",
+                                kind(self.step),
+                                if self.step == RateStep::Two {
+                                    " or a fixed angle in degrees (a locked axis)"
+                                } else {
+                                    ""
+                                }
+                            ))
+                            .at_param(Some("outer_angle")),
+                        );
+                        Ok((c.clone(), f64::NAN))
+                    }
+                }
+            }
+        };
+        let latitude_deg = match p.latitude_deg {
+            Some(l) => l,
+            None => match schema
+                .metadata()
+                .get(LATITUDE_KEY)
+                .map(|t| t.trim().parse::<f64>())
+            {
+                Some(Ok(l)) if l > -90.0 && l < 90.0 => l,
+                Some(_) => {
+                    errors.push(
+                        PlanError::invalid(format!(
+                            "file metadata `{LATITUDE_KEY}` is not a latitude in (-90, 90); set `latitude_deg`"
+                        ))
+                        .at_param(Some("latitude_deg")),
+                    );
+                    0.0
+                }
+                None if schema.metadata().contains_key(ASSUMED_SCHEMA_KEY) => 0.0,
+                None => {
+                    errors.push(
+                        PlanError::invalid(format!(
+                            "no latitude: set `latitude_deg` or give the file metadata `{LATITUDE_KEY}` (the Earth rate is part of the kinematic rate)"
+                        ))
+                        .at_param(Some("latitude_deg")),
+                    );
+                    0.0
+                }
+            },
+        };
+        PlanError::collect(errors)?;
+        Ok(Layout {
+            fs: fs.unwrap_or(1.0),
+            block,
+            gyro_factor,
+            inner,
+            inner_to_rad,
+            outer,
+            latitude_deg,
+            warnings,
+        })
+    }
+
+    fn schema(&self, input: &Schema) -> SchemaRef {
+        let mut fields: Vec<Field> = vec![field("time", DataType::Float64, Some("s"))];
+        for axis in axes(self.step) {
+            fields.push(field(axis, DataType::Float64, Some("deg/h")));
+        }
+        for axis in axes(self.step) {
+            for name in &self.names {
+                let unit = rate_parameter(name).map_or("", |(_, u)| u);
+                fields.push(field(
+                    &format!("{axis}.{name}"),
+                    DataType::Float64,
+                    Some(&format!("deg/h per {unit}")),
+                ));
+            }
+        }
+        fields.push(Field::new("rows", DataType::UInt64, false));
+        let mut md = input.metadata().clone();
+        md.insert(
+            "sample_rate_hz".to_owned(),
+            format!("{}", 1.0 / self.p.block_s),
+        );
+        Arc::new(Schema::new_with_metadata(fields, md))
+    }
+
+    fn angle(name: &str, to_rad: f64, input: &Table, time: &[f64]) -> Result<Vec<f64>, StageError> {
+        let mut a: Vec<f64> = input.f64_values(name)?.iter().map(|x| x * to_rad).collect();
+        if let Some(k) = a.iter().position(|x| !x.is_finite()) {
+            return Err(StageError::data(format!(
+                "`{name}` is not finite at row {k}"
+            )));
+        }
+        unwrap_in_place(time, &mut a, TAU);
+        Ok(a)
+    }
+}
+
+impl Stage for RateStepStage {
+    fn plan(&self, inputs: &[SchemaRef]) -> Result<StagePlan, PlanError> {
+        let layout = self.layout(&inputs[0])?;
+        let mut cols = self.p.columns.clone();
+        cols.push(self.p.time.clone());
+        cols.push(layout.inner.clone());
+        if let Ok((c, _)) = &layout.outer {
+            cols.push(c.clone());
+        }
+        let mut plan = StagePlan::new(vec![self.schema(&inputs[0])])
+            .needs(vec![Needs::Columns {
+                columns: cols,
+                passthrough: false,
+            }])
+            .whole_series();
+        for w in layout.warnings {
+            plan = plan.warn(w);
+        }
+        Ok(plan)
+    }
+
+    fn run(&self, inputs: &[Table], ctx: &ExecCtx) -> Result<Vec<Table>, StageError> {
+        let input = &inputs[0];
+        let layout = self
+            .layout(input.schema())
+            .map_err(|e| StageError::Internal(e.to_string()))?;
+        let p = &self.p;
+        let time = input.f64_values(&p.time)?;
+        if time.len() < 2 {
+            return Err(StageError::data("the input has fewer than two rows"));
+        }
+        if let Some(k) = crate::kernels::scan::first_not_increasing(&time) {
+            return Err(StageError::data(format!(
+                "`{}` does not increase at row {k}",
+                p.time
+            )));
+        }
+        let theta = Self::angle(&layout.inner, layout.inner_to_rad, input, &time)?;
+        let beta = match &layout.outer {
+            Ok((c, f)) => Self::angle(c, *f, input, &time)?,
+            Err(b) => vec![*b; time.len()],
+        };
+        // The step's motion.
+        let turn = |a: &[f64]| {
+            let (lo, hi) = a
+                .iter()
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), x| {
+                    (l.min(*x), h.max(*x))
+                });
+            (hi - lo).to_degrees()
+        };
+        if turn(&theta) < 360.0 {
+            return Err(StageError::data(format!(
+                "{}: the inner axis turns by {:.1} deg in all; the step needs it to turn",
+                kind(self.step),
+                turn(&theta)
+            )));
+        }
+        let outer_turn = turn(&beta);
+        match self.step {
+            RateStep::Two if outer_turn > LOCKED_DEG => {
+                let k = beta
+                    .iter()
+                    .position(|b| (b - beta[0]).abs().to_degrees() > LOCKED_DEG)
+                    .unwrap_or(0);
+                return Err(StageError::data(format!(
+                    "calib_step2 needs the outer axis locked (the step-1 record), but it moves by {outer_turn:.2} deg (from t = {:.3} s)",
+                    time[k]
+                )));
+            }
+            RateStep::ThreeB if outer_turn < OUTER_TURN_DEG => {
+                return Err(StageError::data(format!(
+                    "calib_step3b needs the outer axis to turn (the step-3 record), but it turns by {outer_turn:.2} deg in all (at least {OUTER_TURN_DEG} deg)"
+                )));
+            }
+            _ => {}
+        }
+        let map = grid_map(&time, layout.fs);
+        if !map.gaps.is_empty() {
+            ctx.warn(format!(
+                "{} lost rows in {} gaps (first before row {}, t = {:.3} s): the row after each gap is left out of its block",
+                map.lost_rows(),
+                map.gaps.len(),
+                map.gaps[0].row,
+                map.gaps[0].time
+            ));
+        }
+        let dtheta: Vec<Vec<f64>> = p
+            .columns
+            .iter()
+            .zip(layout.gyro_factor)
+            .map(|(c, f)| Ok(input.f64_values(c)?.iter().map(|x| x * f).collect()))
+            .collect::<Result<_, StageError>>()?;
+        if let Some((c, k)) = dtheta
+            .iter()
+            .enumerate()
+            .find_map(|(c, v)| v.iter().position(|x| !x.is_finite()).map(|k| (c, k)))
+        {
+            return Err(StageError::data(format!(
+                "`{}` is not finite at row {k}",
+                p.columns[c]
+            )));
+        }
+        let r = rate_regressors(
+            &self.params,
+            [&dtheta[0], &dtheta[1], &dtheta[2]],
+            &theta,
+            &beta,
+            &map.grid,
+            1.0 / layout.fs,
+            earth_rate_enu(layout.latitude_deg),
+            layout.block,
+        );
+        if r.rows.is_empty() {
+            return Err(StageError::data(format!(
+                "the record is shorter than one block of {} s",
+                p.block_s
+            )));
+        }
+        let steady_rad_s = STEADY_DEG_S.to_radians();
+        let keep: Vec<usize> = (0..r.rows.len())
+            .filter(|&b| r.rate_changes[b].iter().all(|c| c.abs() <= steady_rad_s))
+            .collect();
+        let dropped = r.rows.len() - keep.len();
+        if dropped > 0 {
+            let first = (0..r.rows.len())
+                .find(|b| !keep.contains(b))
+                .map_or(0.0, |b| time[r.rows[b]]);
+            ctx.warn(format!(
+                "{dropped} of {} blocks left out because a table rate changes across them by more than {STEADY_DEG_S} deg/s (spin-ups, reversals, stops; the first ends at t = {first:.3} s): there a residual delay and the rate change within a row distort the kinematic rate",
+                r.rows.len()
+            ));
+        }
+        if keep.is_empty() {
+            return Err(StageError::data(
+                "no block with steady table rates: the step needs stretches of constant rotation",
+            ));
+        }
+        let col = |v: Vec<f64>| -> ArrayRef { Arc::new(Float64Array::from(v)) };
+        let axes_used = axes(self.step).len();
+        let mut arrays = vec![col(keep.iter().map(|&b| time[r.rows[b]]).collect())];
+        for i in 0..axes_used {
+            arrays.push(col(keep
+                .iter()
+                .map(|&b| r.residual[b][i] / DEG_PER_H)
+                .collect()));
+        }
+        for i in 0..axes_used {
+            for j in 0..self.params.len() {
+                arrays.push(col(keep
+                    .iter()
+                    .map(|&b| r.regressors[b][i][j] / DEG_PER_H)
+                    .collect()));
+            }
+        }
+        arrays.push(Arc::new(arrow::array::UInt64Array::from(
+            keep.iter().map(|&b| r.counts[b] as u64).collect::<Vec<_>>(),
+        )));
+        Ok(vec![Table::from_columns(
+            self.schema(input.schema()),
+            &arrays,
+            ctx.batch_rows,
+        )?])
+    }
+}

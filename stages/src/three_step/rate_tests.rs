@@ -1,0 +1,110 @@
+//! `calib_step2` and `calib_step3b` on simulated step records through `sync` and
+//! `compensate`: least squares on their output recovers the injected errors (methods.md 3.5
+//! item 3 for the rate domain), the delay matters as methods.md says, and records of the wrong
+//! motion are refused.
+
+use super::rate::{RateStep, default_parameters, factory};
+use super::test_support::{least_squares, prepared, truth, truths, with_errors};
+use crate::kernels::simulate::preset;
+use crate::kernels::strapdown::tests::noise_free;
+use crate::signal::test_stage::run_stage;
+use sagnac_engine::Table;
+
+fn step(s: RateStep, params: &str, input: &Table) -> Result<(Table, Vec<String>), String> {
+    run_stage(&factory(s), params, std::slice::from_ref(input)).map(|(mut t, w)| (t.remove(0), w))
+}
+
+fn axes(s: RateStep) -> &'static [&'static str] {
+    match s {
+        RateStep::Two => &["r_x", "r_y"],
+        RateStep::ThreeB => &["r_x", "r_y", "r_z"],
+    }
+}
+
+/// Least squares on the whole noise-free `name` record with the paper's errors, compensated
+/// with `known` first.
+fn estimate(s: RateStep, name: &str, known: &[(&str, f64)]) -> Vec<(String, f64)> {
+    let p = with_errors(noise_free(name, preset(name).unwrap().duration_s));
+    let input = prepared(&p, true, known);
+    let (out, warnings) = step(s, "", &input).unwrap();
+    // The spin-ups, reversals and stops are left out, and said so; nothing else is wrong.
+    assert!(
+        warnings.len() == 1 && warnings[0].contains("blocks left out because a table rate changes"),
+        "{warnings:?}"
+    );
+    let names = default_parameters(s);
+    let x = least_squares(&out, axes(s), names);
+    names.iter().map(|n| (*n).to_owned()).zip(x).collect()
+}
+
+#[test]
+fn noise_free_records_give_back_the_injected_errors_in_the_rate_domain() {
+    // Step 2 on the step-1 record as it comes (the rate domain does not need the other
+    // steps' values: the x and y gyros see only the Earth rate besides the inner rate's
+    // tilts), step 3b on the step-3 record compensated with the steps 1 and 2 parameters.
+    let two = estimate(RateStep::Two, "step1", &[]);
+    let rest = ["dK_z", "gamma_xz", "gamma_yz", "eps_x", "eps_y", "eps_z"];
+    let three = estimate(RateStep::ThreeB, "step3", &truths(&rest));
+    for (label, got) in [("step2", &two), ("step3b", &three)] {
+        for (n, x) in got {
+            let want = if label == "step3b" && n.starts_with("eps_") {
+                // Already compensated: the residual is zero.
+                0.0
+            } else {
+                truth(n)
+            };
+            eprintln!("{label} {n}: {x:.6} (truth {want})");
+            let tolerance = match n.as_str() {
+                // The nuisances: no azimuth or level error was injected; the inner offset takes
+                // up what sync's delay estimate leaves (measured 0.38" = 60 deg/s x 1.7 us).
+                "c1_x" | "s1_x" | "c1_y" | "s1_y" => 1e-4,
+                "inner_offset" => 1.0,
+                _ if want == 0.0 => 1e-4,
+                _ => 1e-3 * want.abs(),
+            };
+            assert!((x - want).abs() < tolerance, "{label} {n}: {x} vs {want}");
+        }
+    }
+}
+
+#[test]
+fn an_uncompensated_delay_is_flagged_and_biases_step_3b() {
+    // Without sync the recorded angle lags by the simulator's 1 ms: the stage warns, and the
+    // delay shows up in the inner offset (60 deg/s x 1 ms = 216 arcsec), not in the five.
+    let p = with_errors(noise_free("step3", 300.0));
+    let rest = ["dK_z", "gamma_xz", "gamma_yz", "eps_x", "eps_y", "eps_z"];
+    let input = prepared(&p, false, &truths(&rest));
+    let (out, warnings) = step(RateStep::ThreeB, "", &input).unwrap();
+    assert!(
+        warnings.iter().any(|w| w.contains("not delay-compensated")),
+        "{warnings:?}"
+    );
+    let names = default_parameters(RateStep::ThreeB);
+    let x = least_squares(&out, axes(RateStep::ThreeB), names);
+    let get = |n: &str| x[names.iter().position(|m| *m == n).unwrap()];
+    eprintln!("inner_offset without sync: {} arcsec", get("inner_offset"));
+    assert!(
+        (get("inner_offset").abs() - 216.0).abs() < 5.0,
+        "{}",
+        get("inner_offset")
+    );
+}
+
+#[test]
+fn a_record_of_the_wrong_motion_is_refused() {
+    let step3 = prepared(&noise_free("step3", 60.0), true, &[]);
+    let e = step(RateStep::Two, "", &step3).unwrap_err();
+    assert!(e.contains("calib_step2 needs the outer axis locked"), "{e}");
+    let step1 = prepared(&noise_free("step1", 60.0), true, &[]);
+    let e = step(RateStep::ThreeB, "", &step1).unwrap_err();
+    assert!(
+        e.contains("calib_step3b needs the outer axis to turn"),
+        "{e}"
+    );
+    let e = step(RateStep::ThreeB, "outer_angle = 0.0", &step3).unwrap_err();
+    assert!(e.contains("outer_angle"), "{e}");
+    let e = step(RateStep::Two, "block_s = 0.0123", &step1).unwrap_err();
+    assert!(e.contains("not a whole number of samples"), "{e}");
+    let e = step(RateStep::Two, "parameters = [\"eps_q\"]", &step1).unwrap_err();
+    assert!(e.contains("parameters[0] = `eps_q`"), "{e}");
+}

@@ -1,0 +1,490 @@
+//! `calib_step1` and `calib_step3`: the velocity-domain steps of the three-step calibration
+//! (methods.md 3.1 and 3.3). A static-base navigation of the compensated record gives the
+//! velocity errors `v_E, v_N` (the measurements), and the sensitivity propagation of
+//! [`crate::kernels::sensitivity`] their regressors `d v / d x` for the chosen parameters, with
+//! the same increments and attitude. The output feeds `rls`: columns `v_e`, `v_n` and
+//! `v_e.<parameter>`, `v_n.<parameter>` (m/s per unit of the parameter), `rls`'s default
+//! regressor names.
+//!
+//! What the stages check, because the physics of each step depends on it:
+//! * Step 1 needs the outer axis locked (only the inner rotation may excite the errors) and
+//!   the inner axis horizontal: with `z_b` vertical, `dK_z` and `eps_z` are seen only through
+//!   `Omega_N phi_U`, 10 to 50 times weaker (methods.md 3.1). A moving outer axis is an error,
+//!   a tilted one a warning with the weakening factor.
+//! * Step 3 needs the outer axis to turn: only then do the x and y gyros see a large rate
+//!   (methods.md 3.4). No outer motion is an error.
+//! * Both need the inner axis to turn.
+
+use std::f64::consts::TAU;
+use std::sync::Arc;
+
+use arrow::array::{ArrayRef, Float64Array};
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use sagnac_engine::schema::field;
+use sagnac_engine::{
+    CreateCtx, ExecCtx, Needs, ParamDoc, ParamError, PlanError, PortDoc, Stage, StageDoc,
+    StageError, StagePlan, Table, TypedFactory,
+};
+use serde::Deserialize;
+
+use crate::kernels::angle::unwrap_in_place;
+use crate::kernels::sensitivity::{Parameter, Setting, parameter, propagate};
+use crate::kernels::simulate::geometry::earth_rate_enu;
+use crate::kernels::strapdown::{NavConfig, NavOutput, navigate};
+use crate::navigation::setup::{
+    self, AngleSource, EulerDeg, InitialAttitude, Layout, NavInput, PlannedAngle, parse_initial,
+};
+
+/// Which step a stage is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Step {
+    One,
+    Three,
+}
+
+/// The outer axis counts as locked while it moves by less than this, deg: a locked table holds
+/// its angle to the encoder's resolution (1e-4 deg), and a degree of outer motion is no longer
+/// step 1's motion: it moves `z_b` by 3600 times the arcsec tilts step 1 calibrates.
+const LOCKED_DEG: f64 = 1.0;
+/// Step 3's outer axis must turn by at least this, deg: `S_xy`'s signal grows as the square of
+/// the outer turn, and a quarter turn is where its velocity error passes the others'.
+const OUTER_TURN_DEG: f64 = 90.0;
+/// The inner axis must turn by at least one revolution for either step, deg.
+const INNER_TURN_DEG: f64 = 360.0;
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VelocityStepParams {
+    #[serde(default)]
+    pub parameters: Option<Vec<String>>,
+    #[serde(default = "default_gyros")]
+    pub columns: Vec<String>,
+    #[serde(default = "default_accs")]
+    pub acc_columns: Vec<String>,
+    #[serde(default = "default_time")]
+    pub time: String,
+    #[serde(default)]
+    pub latitude_deg: Option<f64>,
+    #[serde(default)]
+    pub height_m: Option<f64>,
+    #[serde(default = "default_initial")]
+    pub initial_attitude: InitialAttitude,
+    #[serde(default)]
+    pub inner_angle: Option<AngleSource>,
+    #[serde(default)]
+    pub outer_angle: Option<AngleSource>,
+    #[serde(default = "default_output_rate")]
+    pub output_rate_hz: f64,
+}
+
+fn default_gyros() -> Vec<String> {
+    ["dtheta_x", "dtheta_y", "dtheta_z"]
+        .map(String::from)
+        .to_vec()
+}
+fn default_accs() -> Vec<String> {
+    ["dv_x", "dv_y", "dv_z"].map(String::from).to_vec()
+}
+fn default_time() -> String {
+    "time".into()
+}
+fn default_initial() -> InitialAttitude {
+    InitialAttitude::Named("table".into())
+}
+fn default_output_rate() -> f64 {
+    10.0
+}
+
+/// The parameters a step estimates by default (methods.md 3.1 and 3.3, with the initial
+/// attitude errors as nuisance states: the counters' starting phase and the table's level act
+/// as one, methods.md 9).
+pub fn default_parameters(step: Step) -> &'static [&'static str] {
+    match step {
+        Step::One => &[
+            "dK_z", "eps_z", "gamma_xz", "gamma_yz", "eps_x", "eps_y", "phi_E0", "phi_N0",
+        ],
+        Step::Three => &[
+            "dK_x", "dK_y", "gamma_yx", "gamma_zx", "gamma_zy", "phi_E0", "phi_N0",
+        ],
+    }
+}
+
+fn kind(step: Step) -> &'static str {
+    match step {
+        Step::One => "calib_step1",
+        Step::Three => "calib_step3",
+    }
+}
+
+pub fn factory(step: Step) -> TypedFactory<VelocityStepParams> {
+    let (what, defaults) = match step {
+        Step::One => (
+            "Step 1 of the three-step calibration (methods.md 3.1): outer axis locked with z_b horizontal (beta = -90 deg), the inner axis turning back and forth",
+            default_parameters(Step::One),
+        ),
+        Step::Three => (
+            "Step 3 of the three-step calibration (methods.md 3.3): inner and outer axes turning together",
+            default_parameters(Step::Three),
+        ),
+    };
+    let names: Vec<&str> = crate::kernels::sensitivity::PARAMETERS
+        .iter()
+        .map(|(n, _, _)| *n)
+        .collect();
+    let doc = StageDoc {
+        kind: kind(step).into(),
+        summary: format!(
+            "{what}. Velocity-domain measurements and regressors for `rls`: the static-base navigation's velocity errors v_e, v_n (m/s) at output_rate_hz and, for every parameter, v_e.<parameter> and v_n.<parameter> (m/s per ppm, arcsec or deg/h), propagated with the record's own increments and attitude, Earth rate and Coriolis included (methods.md 3.0). Checks that the record's motion is the step's."
+        ),
+        params: vec![
+            ParamDoc::optional(
+                "parameters",
+                "[string]",
+                &format!("{defaults:?}"),
+                &format!(
+                    "the parameters to make regressors for: any of {}",
+                    names.join(", ")
+                ),
+            ),
+            ParamDoc::optional(
+                "columns",
+                "[string]",
+                "[\"dtheta_x\", \"dtheta_y\", \"dtheta_z\"]",
+                "the compensated b-frame angle increments (after `compensate`)",
+            ),
+            ParamDoc::optional(
+                "acc_columns",
+                "[string]",
+                "[\"dv_x\", \"dv_y\", \"dv_z\"]",
+                "the compensated b-frame velocity increments",
+            ),
+            ParamDoc::optional("time", "string", "\"time\"", "the time column"),
+            ParamDoc::optional(
+                "latitude_deg",
+                "float",
+                "file metadata `latitude_deg`",
+                "site latitude",
+            )
+            .unit("deg"),
+            ParamDoc::optional(
+                "height_m",
+                "float",
+                "file metadata `height_m`, else 0 with a warning",
+                "site height, for gravity",
+            )
+            .unit("m"),
+            ParamDoc::optional(
+                "initial_attitude",
+                "\"table\" | { roll_deg, pitch_deg, heading_deg }",
+                "\"table\"",
+                "C_b^n at the start, as in `strapdown`",
+            ),
+            ParamDoc::optional(
+                "inner_angle",
+                "string | float",
+                "`table_angle` if present, else `inner_angle`",
+                "theta: a column or a fixed angle",
+            )
+            .unit("deg"),
+            ParamDoc::optional(
+                "outer_angle",
+                "string | float",
+                "`outer_table_angle` if present (sync's `outer_output`), else `outer_angle`",
+                "beta: a column or a fixed angle; a column is needed for the schedule check",
+            )
+            .unit("deg"),
+            ParamDoc::optional(
+                "output_rate_hz",
+                "float",
+                "10",
+                "measurement rows per second (methods.md 3.0: 1 to 10 Hz)",
+            )
+            .unit("Hz"),
+        ],
+        inputs: vec![PortDoc::new(
+            "in",
+            "a step recording after `compensate`: b-frame increments, time and the turntable angles; schema metadata `sample_rate_hz`",
+        )],
+        optional_inputs: 0,
+        outputs: vec![PortDoc::new(
+            "main",
+            "at output_rate_hz: `time` (s), `v_e`, `v_n` (m/s), and `v_e.<parameter>`, `v_n.<parameter>` for every parameter",
+        )],
+        example: format!(
+            "[stages.step]\ntype = \"{}\"\ninputs = [\"comp\"]\nparams = {{ output_rate_hz = 10.0 }}\n",
+            kind(step)
+        ),
+    };
+    TypedFactory::new(doc, move |p: VelocityStepParams, _ctx: &CreateCtx| {
+        let mut errors = Vec::new();
+        let list: Vec<String> = p.parameters.clone().unwrap_or_else(|| {
+            default_parameters(step)
+                .iter()
+                .map(|s| (*s).to_owned())
+                .collect()
+        });
+        let mut params = Vec::new();
+        for (i, name) in list.iter().enumerate() {
+            match parameter(name) {
+                Some((par, _)) if params.contains(&par) => errors.push(ParamError::new(
+                    "parameters",
+                    format!("`{name}` is listed twice"),
+                )),
+                Some((par, _)) => params.push(par),
+                None => errors.push(ParamError::new(
+                    "parameters",
+                    format!(
+                        "parameters[{i}] = `{name}` is not one of {}",
+                        names.join(", ")
+                    ),
+                )),
+            }
+        }
+        if list.is_empty() {
+            errors.push(ParamError::new(
+                "parameters",
+                "needs at least one parameter",
+            ));
+        }
+        if p.columns.len() != 3 || p.acc_columns.len() != 3 {
+            errors.push(ParamError::new(
+                "columns",
+                "needs three gyro and three accelerometer increment columns",
+            ));
+        }
+        let initial = match parse_initial(&p.initial_attitude) {
+            Ok(e) => e,
+            Err(e) => {
+                errors.push(ParamError::new("initial_attitude", e));
+                None
+            }
+        };
+        if !(p.output_rate_hz.is_finite() && p.output_rate_hz > 0.0) {
+            errors.push(ParamError::new("output_rate_hz", "must be positive"));
+        }
+        if !errors.is_empty() {
+            return Err(errors);
+        }
+        Ok(Box::new(VelocityStep {
+            step,
+            names: list,
+            params,
+            initial,
+            p,
+        }) as Box<dyn Stage>)
+    })
+}
+
+#[derive(Debug)]
+pub struct VelocityStep {
+    step: Step,
+    names: Vec<String>,
+    params: Vec<Parameter>,
+    initial: Option<EulerDeg>,
+    p: VelocityStepParams,
+}
+
+impl VelocityStep {
+    fn input(&self) -> NavInput<'_> {
+        let p = &self.p;
+        NavInput {
+            columns: &p.columns,
+            acc_columns: &p.acc_columns,
+            time: &p.time,
+            latitude_deg: p.latitude_deg,
+            longitude_deg: Some(0.0),
+            height_m: p.height_m,
+            initial: self.initial,
+            inner_angle: p.inner_angle.as_ref(),
+            outer_angle: p.outer_angle.as_ref(),
+            output_rate_hz: p.output_rate_hz,
+            needs_longitude: false,
+        }
+    }
+
+    fn layout(&self, schema: &Schema) -> Result<Layout, PlanError> {
+        let (layout, mut errors) = setup::plan(&self.input(), schema);
+        // The schedule check reads the outer angle: a fixed one is a locked axis, which
+        // step 3 cannot have.
+        if self.step == Step::Three && matches!(self.p.outer_angle, Some(AngleSource::Fixed(_))) {
+            errors.push(
+                PlanError::invalid(
+                    "step 3 needs the outer axis to turn: give the outer angle as a column, not a fixed angle",
+                )
+                .at_param(Some("outer_angle")),
+            );
+        }
+        PlanError::collect(errors)?;
+        Ok(layout)
+    }
+
+    fn schema(&self, input: &Schema) -> SchemaRef {
+        let mut fields: Vec<Field> = vec![
+            field("time", DataType::Float64, Some("s")),
+            field("v_e", DataType::Float64, Some("m/s")),
+            field("v_n", DataType::Float64, Some("m/s")),
+        ];
+        for axis in ["v_e", "v_n"] {
+            for (name, par) in self.names.iter().zip(&self.params) {
+                let unit = parameter(name).map_or("", |(_, u)| u);
+                debug_assert!(parameter(name).is_some_and(|(q, _)| q == *par));
+                fields.push(field(
+                    &format!("{axis}.{name}"),
+                    DataType::Float64,
+                    Some(&format!("m/s per {unit}")),
+                ));
+            }
+        }
+        let mut md = input.metadata().clone();
+        md.insert(
+            "sample_rate_hz".to_owned(),
+            format!("{}", self.p.output_rate_hz),
+        );
+        Arc::new(Schema::new_with_metadata(fields, md))
+    }
+
+    /// The total turn (deg) of a planned angle over the record, and the time it first leaves
+    /// its start by `LOCKED_DEG`.
+    fn turn(
+        angle: &PlannedAngle,
+        input: &Table,
+        time: &[f64],
+    ) -> Result<(f64, Option<f64>), StageError> {
+        let PlannedAngle::Column { name, to_rad, .. } = angle else {
+            return Ok((0.0, None));
+        };
+        let mut a: Vec<f64> = input.f64_values(name)?.iter().map(|x| x * to_rad).collect();
+        if let Some(k) = a.iter().position(|x| !x.is_finite()) {
+            return Err(StageError::data(format!(
+                "`{name}` is not finite at row {k}"
+            )));
+        }
+        unwrap_in_place(time, &mut a, TAU);
+        let (lo, hi) = a
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), x| {
+                (lo.min(*x), hi.max(*x))
+            });
+        let first_move = a
+            .iter()
+            .position(|x| (x - a[0]).abs().to_degrees() > LOCKED_DEG)
+            .map(|k| time[k]);
+        Ok(((hi - lo).to_degrees(), first_move))
+    }
+
+    fn check_schedule(
+        &self,
+        layout: &Layout,
+        input: &Table,
+        time: &[f64],
+        beta0: f64,
+        ctx: &ExecCtx,
+    ) -> Result<(), StageError> {
+        let Some([inner, outer]) = &layout.angles else {
+            ctx.warn(
+                "the initial attitude was given, so the table's motion is not checked against the step",
+            );
+            return Ok(());
+        };
+        let (inner_turn, _) = Self::turn(inner, input, time)?;
+        if inner_turn < INNER_TURN_DEG && matches!(inner, PlannedAngle::Column { .. }) {
+            return Err(StageError::data(format!(
+                "{}: the inner axis turns by {inner_turn:.1} deg in all; the step needs it to turn (at least a revolution)",
+                kind(self.step)
+            )));
+        }
+        let (outer_turn, first_move) = Self::turn(outer, input, time)?;
+        match self.step {
+            Step::One => {
+                if let Some(t) = first_move {
+                    return Err(StageError::data(format!(
+                        "calib_step1 needs the outer axis locked, but it moves by {outer_turn:.2} deg (from t = {t:.3} s): that is not a step-1 record (use calib_step3 for dual-axis motion)"
+                    )));
+                }
+                let vertical = beta0.cos().abs();
+                if vertical > 0.5 {
+                    ctx.warn(format!(
+                        "the inner axis is {:.1} deg from horizontal (beta = {:.1} deg): dK_z and eps_z are seen only through the Earth rate's coupling, 10 to 50 times weaker than with beta = -90 deg (methods.md 3.1)",
+                        90.0 - beta0.cos().abs().acos().to_degrees(),
+                        beta0.to_degrees()
+                    ));
+                }
+            }
+            Step::Three => {
+                if outer_turn < OUTER_TURN_DEG {
+                    return Err(StageError::data(format!(
+                        "calib_step3 needs the outer axis to turn, but it turns by {outer_turn:.2} deg in all (at least {OUTER_TURN_DEG} deg): that is not a step-3 record"
+                    )));
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Stage for VelocityStep {
+    fn plan(&self, inputs: &[SchemaRef]) -> Result<StagePlan, PlanError> {
+        let layout = self.layout(&inputs[0])?;
+        let mut plan = StagePlan::new(vec![self.schema(&inputs[0])])
+            .needs(vec![Needs::Columns {
+                columns: layout.needed_columns(&self.input()),
+                passthrough: false,
+            }])
+            .whole_series();
+        for w in layout.warnings {
+            plan = plan.warn(w);
+        }
+        Ok(plan)
+    }
+
+    fn run(&self, inputs: &[Table], ctx: &ExecCtx) -> Result<Vec<Table>, StageError> {
+        let input = &inputs[0];
+        let layout = self
+            .layout(input.schema())
+            .map_err(|e| StageError::Internal(e.to_string()))?;
+        let loaded = setup::load(&self.input(), &layout, input, ctx)?;
+        // beta at the start, from C_b^n = R_x(beta) R_z(theta): C[2][2] = cos beta,
+        // C[1][2] = -sin beta.
+        let beta0 = (-loaded.c0[1][2]).atan2(loaded.c0[2][2]);
+        self.check_schedule(&layout, input, &loaded.time, beta0, ctx)?;
+        let dt = 1.0 / layout.fs;
+        let cfg = NavConfig::new(dt, layout.latitude_deg, 0.0, layout.height_m);
+        let (th, dv) = (&loaded.dtheta, &loaded.dv);
+        let th = [&th[0][..], &th[1][..], &th[2][..]];
+        let dv = [&dv[0][..], &dv[1][..], &dv[2][..]];
+        let mut nav = NavOutput::default();
+        navigate(
+            &cfg,
+            &loaded.c0,
+            th,
+            dv,
+            &loaded.grid_time,
+            layout.decimate,
+            &mut nav,
+        )
+        .map_err(|e| StageError::data(e.to_string()))?;
+        let setting = Setting {
+            dt,
+            earth_rate: earth_rate_enu(layout.latitude_deg),
+            initial_c_b_n: loaded.c0,
+        };
+        let reg = propagate(&setting, &self.params, th, dv, layout.decimate);
+        debug_assert_eq!(reg.rows.len(), nav.len());
+        let col = |v: Vec<f64>| -> ArrayRef { Arc::new(Float64Array::from(v)) };
+        let mut arrays = vec![
+            col(loaded.recorded_times(&nav.time, layout.fs)),
+            col(nav.v_e),
+            col(nav.v_n),
+        ];
+        for h in [&reg.east, &reg.north] {
+            for j in 0..self.params.len() {
+                arrays.push(col(h.iter().map(|row| row[j]).collect()));
+            }
+        }
+        Ok(vec![Table::from_columns(
+            self.schema(input.schema()),
+            &arrays,
+            ctx.batch_rows,
+        )?])
+    }
+}
