@@ -15,6 +15,17 @@
 //!   prior variance the data removed) is below 0.01 is reported in a warning: its estimate is
 //!   the prior's. With forgetting, a state the recent data do not excite has its variance grow
 //!   by `1 / lambda` per update, and its information can fall below zero.
+//! * Whether the noise model holds: the reported `std` is the kernel's (`std_model`, which
+//!   assumes the measurement noise is white with the given std) scaled by what the
+//!   innovations show ([`noise_scale`]). Measurements of a physical system rarely have white
+//!   noise of a known size: velocity errors integrate the gyros' angle random walk, and what the
+//!   model leaves out lingers. Normalised innovations that are `v` times too large in mean
+//!   square and serially correlated with lag-1 coefficient `rho` make the white-noise std too
+//!   small by about `sqrt(v (1 + rho) / (1 - rho))` (the variance of a mean of AR(1) noise
+//!   against white noise of the same variance). The stage reports `std` with that factor and
+//!   warns when it exceeds 2; the factor never lowers the std. It is a first-order correction
+//!   for noise that is correlated but stationary; what a model leaves out systematically is a
+//!   bias no noise figure covers, which only repeated records or a Monte Carlo show.
 
 use std::collections::BTreeSet;
 use std::sync::Arc;
@@ -34,6 +45,55 @@ use crate::kernels::rls::{Rls, RlsScratch};
 /// Below this information a state counts as not observable (the data removed less than 1 %
 /// of its prior variance).
 const OBSERVABLE_INFORMATION: f64 = 0.01;
+
+/// The innovations' statistics are taken after this fraction of the updates: the first ones
+/// carry the prior's large predicted variance and say little about the noise.
+const BURN_IN: f64 = 0.1;
+
+/// Mean square and lag-1 autocorrelation of one measurement's normalised innovations
+/// `innovation / predicted std` after the burn-in.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct InnovationStats {
+    pub mean_square: f64,
+    pub lag1: f64,
+    pub count: usize,
+}
+
+/// The statistics of `normalised` after the burn-in (`None` with fewer than 10 values left).
+pub fn innovation_stats(normalised: &[f64]) -> Option<InnovationStats> {
+    let start = (normalised.len() as f64 * BURN_IN).ceil() as usize;
+    let z = &normalised[start.min(normalised.len())..];
+    if z.len() < 10 {
+        return None;
+    }
+    let n = z.len() as f64;
+    let mean_square = z.iter().map(|x| x * x).sum::<f64>() / n;
+    let mean = z.iter().sum::<f64>() / n;
+    let var: f64 = z.iter().map(|x| (x - mean) * (x - mean)).sum();
+    let cov: f64 = z.windows(2).map(|w| (w[0] - mean) * (w[1] - mean)).sum();
+    let lag1 = if var > 0.0 { cov / var } else { 0.0 };
+    Some(InnovationStats {
+        mean_square,
+        lag1,
+        count: z.len(),
+    })
+}
+
+/// The factor (at least 1) by which the white-noise std understates the uncertainty, from one
+/// measurement's innovation statistics: `sqrt(max(1, v (1 + rho) / (1 - rho)))` with `rho`
+/// clipped to `[0, 1 - 2 / count]` (negative correlation is not taken as a reason to shrink,
+/// and a correlation of 1 means at most one independent value). Innovations far below their
+/// predicted size (a `noise` set generously) may be correlated without harm: what counts is
+/// the variance of their mean against the model's, the product.
+pub fn noise_scale(stats: &InnovationStats) -> f64 {
+    let rho = stats
+        .lag1
+        .clamp(0.0, 1.0 - 2.0 / stats.count as f64)
+        .max(0.0);
+    (stats.mean_square * (1.0 + rho) / (1.0 - rho))
+        .max(1.0)
+        .sqrt()
+}
 
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -103,7 +163,7 @@ pub fn factory() -> TypedFactory<RlsParams> {
         inputs: vec![PortDoc::new("in", "a table with the time, the measurement and the regressor columns (Float64)")],
         optional_inputs: 0,
         outputs: vec![
-            PortDoc::new("estimate", "one row per state: `parameter`, `value`, `std`, `prior_std` (in the state's unit), `unit`, `information` (1 - (std/prior_std)^2: the fraction of the prior variance the data removed; 0 = the data say nothing, negative = forgetting let the variance grow past the prior)"),
+            PortDoc::new("estimate", "one row per state: `parameter`, `value`, `std` (`std_model` times `noise_scale`), `std_model` (the white-noise std of the given `noise`), `prior_std` (in the state's unit), `unit`, `information` (1 - (std_model/prior_std)^2: the fraction of the prior variance the data removed; 0 = the data say nothing, negative = forgetting let the variance grow past the prior), `noise_scale` (>= 1: how much the innovations' size and serial correlation say the white-noise std understates)"),
             PortDoc::new("history", "one row per update: `time`, then for every state `<name>` and `<name>_std` (state's unit) after the update (the convergence curves)"),
             PortDoc::new("residuals", "one row per update: `time`, then for every measurement the innovation z - H x before the update (named like the measurement column, same unit) and its predicted std `<column>_std`, sqrt of the diagonal of H P H^T / lambda + R"),
         ],
@@ -331,9 +391,11 @@ impl RlsStage {
             Field::new("parameter", DataType::Utf8, false),
             f64_field("value", None),
             f64_field("std", None),
+            f64_field("std_model", None),
             f64_field("prior_std", None),
             Field::new("unit", DataType::Utf8, false),
             f64_field("information", None),
+            f64_field("noise_scale", None),
         ]);
         let time = f64_field("time", units.time.as_deref());
         let mut history = vec![time.clone()];
@@ -478,8 +540,32 @@ impl Stage for RlsStage {
                 .map_or_else(String::new, |w| format!(", where `{w}` is true")),
         ));
 
-        let std: Vec<f64> = (0..n).map(|j| rls.std(j)).collect();
-        let information: Vec<f64> = std
+        let std_model: Vec<f64> = (0..n).map(|j| rls.std(j)).collect();
+        // What the innovations say of the noise model (see the module doc): the largest
+        // factor over the measurements.
+        let mut scale: f64 = 1.0;
+        for (a, mp) in p.measurements.iter().enumerate() {
+            let normalised: Vec<f64> = res[2 * a]
+                .iter()
+                .zip(&res[2 * a + 1])
+                .map(|(e, s)| e / s)
+                .collect();
+            if let Some(st) = innovation_stats(&normalised) {
+                let f = noise_scale(&st);
+                if f > 2.0 {
+                    ctx.warn(format!(
+                        "the innovations of `{}` are {:.3} times their predicted size (rms) with lag-1 autocorrelation {:.4}: the noise is not white with std {}, so `std` is `std_model` times {f:.3} to cover it; judge the precision by repeated records as well",
+                        mp.column,
+                        st.mean_square.sqrt(),
+                        st.lag1,
+                        mp.noise
+                    ));
+                }
+                scale = scale.max(f);
+            }
+        }
+        let std: Vec<f64> = std_model.iter().map(|s| s * scale).collect();
+        let information: Vec<f64> = std_model
             .iter()
             .zip(&prior)
             .map(|(s, p0)| 1.0 - (s / p0).powi(2))
@@ -502,11 +588,13 @@ impl Stage for RlsStage {
             )),
             col(rls.x().to_vec()),
             col(std),
+            col(std_model),
             col(prior.clone()),
             Arc::new(StringArray::from_iter_values(
                 p.states.iter().map(|s| s.unit.as_str()),
             )),
             col(information),
+            col(vec![scale; n]),
         ];
         let history: Vec<ArrayRef> = std::iter::once(hist_time.clone())
             .chain(hist)

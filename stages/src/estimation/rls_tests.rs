@@ -145,7 +145,7 @@ fn the_stage_equals_the_kernel_and_batch_least_squares() {
     let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
     assert_eq!(f64_bits(est, "value"), bits(rls.x()));
     let std: Vec<f64> = (0..4).map(|j| rls.std(j)).collect();
-    assert_eq!(f64_bits(est, "std"), bits(&std));
+    assert_eq!(f64_bits(est, "std_model"), bits(&std));
     assert_eq!(
         strings(est, "parameter"),
         STATES.map(|s| s.0.to_owned()).to_vec()
@@ -345,8 +345,13 @@ fn decimate_and_where_select_the_rows() {
 fn a_state_the_data_do_not_excite_is_reported_as_not_observable() {
     // `phi_e0` with zero regressors: information exactly 0, value and std the prior's, and a
     // warning naming it (and no other state).
+    // The data are made consistent: the state's part of the measurements goes with its
+    // regressors (otherwise the innovations show the model error, and the stage says so).
     let mut d = data(4);
     for a in 0..2 {
+        for k in 0..ROWS {
+            d.z[a][k] -= d.h[a][3][k] * TRUTH[3];
+        }
         d.h[a][3].fill(0.0);
     }
     let (out, warnings) = run(&params(""), &table(&d, default_names, vec![])).unwrap();
@@ -362,7 +367,7 @@ fn a_state_the_data_do_not_excite_is_reported_as_not_observable() {
     let info = out[0].f64_values("information").unwrap();
     assert_eq!(info[3], 0.0);
     assert_eq!(out[0].f64_values("value").unwrap()[3], STATES[3].3);
-    assert_eq!(out[0].f64_values("std").unwrap()[3], STATES[3].2);
+    assert_eq!(out[0].f64_values("std_model").unwrap()[3], STATES[3].2);
 }
 
 #[test]
@@ -498,5 +503,73 @@ fn parameter_errors_are_reported_at_once() {
         e.contains("states: needs at least one state")
             && e.contains("measurements: needs at least one measurement"),
         "{e}"
+    );
+}
+
+#[test]
+fn the_std_covers_serially_correlated_noise() {
+    // One state, a constant regressor (the mean) and AR(1) noise of lag-1 coefficient 0.95
+    // whose std the params give correctly: the white-noise std understates the scatter of the
+    // estimate over seeds by about sqrt((1 + rho) / (1 - rho)) = 6.2; the reported std covers
+    // it. 300 seeds: the fraction of errors inside 2 std, for `std_model` and for `std`.
+    let rho: f64 = 0.95;
+    let rows = 2000;
+    let (mut inside_model, mut inside) = (0, 0);
+    let seeds = 300;
+    let mut scales = Vec::new();
+    for seed in 0..seeds {
+        let mut rng = ChaCha8Rng::seed_from_u64(1000 + seed);
+        let mut normal = || -> f64 { StandardNormal.sample(&mut rng) };
+        let innovation_std = (1.0 - rho * rho).sqrt();
+        let mut e = normal();
+        let mut z = Vec::with_capacity(rows);
+        for _ in 0..rows {
+            z.push(2.0 + e);
+            e = rho * e + innovation_std * normal();
+        }
+        let fields = vec![
+            field("time", DataType::Float64, Some("s")),
+            field("y", DataType::Float64, None),
+            field("y.m", DataType::Float64, None),
+        ];
+        let time: Vec<f64> = (0..rows).map(|k| k as f64).collect();
+        let cols = vec![f64_col(&time), f64_col(&z), f64_col(&vec![1.0; rows])];
+        let t = Table::from_columns(Arc::new(Schema::new(fields)), &cols, 4096).unwrap();
+        let (out, _) = run(
+            "states = [{ name = \"m\", prior = 100.0 }]\nmeasurements = [{ column = \"y\", noise = 1.0 }]",
+            &t,
+        )
+        .unwrap();
+        let value = out[0].f64_values("value").unwrap()[0];
+        let std = out[0].f64_values("std").unwrap()[0];
+        let std_model = out[0].f64_values("std_model").unwrap()[0];
+        scales.push(std / std_model);
+        inside_model += usize::from((value - 2.0).abs() < 2.0 * std_model);
+        inside += usize::from((value - 2.0).abs() < 2.0 * std);
+    }
+    let (fm, f) = (
+        inside_model as f64 / seeds as f64,
+        inside as f64 / seeds as f64,
+    );
+    let mean_scale = scales.iter().sum::<f64>() / scales.len() as f64;
+    eprintln!("inside 2 std: std_model {fm:.3}, std {f:.3}; mean noise_scale {mean_scale:.2}");
+    // 2 sigma holds 95.4 %; with 300 seeds the binomial std is 1.2 %. The white std holds
+    // about 2 / 6.2 sigma: 25 %.
+    assert!(fm < 0.4, "{fm}");
+    assert!(f > 0.92, "{f}");
+    assert!((mean_scale / 6.245 - 1.0).abs() < 0.1, "{mean_scale}");
+}
+
+#[test]
+fn white_noise_of_the_stated_size_leaves_the_std_alone() {
+    // The innovations of a correct model are white with unit variance: the scale stays near
+    // 1 (within the scatter of a lag-1 estimate over 540 values, 1/sqrt(540) = 0.04, and of
+    // their mean square, sqrt(2/540) = 0.06).
+    let (out, warnings) = run(&params(""), &table(&data(5), default_names, vec![])).unwrap();
+    let scale = out[0].f64_values("noise_scale").unwrap()[0];
+    assert!((1.0..1.2).contains(&scale), "{scale}");
+    assert!(
+        !warnings.iter().any(|w| w.contains("innovations")),
+        "{warnings:?}"
     );
 }
