@@ -9,6 +9,7 @@ mod cli_validate;
 mod common;
 mod compare_modes;
 mod navigate;
+mod navigation_check;
 mod plot;
 mod plugins;
 mod robust_arw_study;

@@ -1,5 +1,6 @@
 //! Navigation from compensated increments: strapdown mechanization (methods.md 3.0, 10.1).
 
+pub mod errors;
 pub mod setup;
 pub mod strapdown;
 
