@@ -6,17 +6,12 @@
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use sagnac_stages::kernels::simulate::geometry::{
-    DEG, earth_rate_enu, mat_mul, mat_vec, normal_gravity, rot_x, transpose,
+    DEG, earth_rate_enu, mat_mul, mat_vec, normal_gravity, rot_x, rot_z, transpose,
 };
 use sagnac_stages::kernels::strapdown::{Algorithm, NavConfig, NavMode, NavOutput, navigate};
 
 const ROWS: usize = 1_000_000;
 const FS: f64 = 200.0;
-
-fn rot_z(a: f64) -> [[f64; 3]; 3] {
-    let (s, c) = a.sin_cos();
-    [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
-}
 
 /// Midpoint increments of `C_b^n = R_x(w2 t) R_z(w1 t)` with Earth rate and gravity: not exact
 /// (the bench times the arithmetic, not the accuracy), but with the rates' real sizes.

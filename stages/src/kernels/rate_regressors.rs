@@ -37,7 +37,7 @@
 //! Rows are averaged into blocks (the model is linear, so block means of the residual and of
 //! the regressors keep it exact) and returned as rates, rad/s.
 
-use crate::kernels::simulate::geometry::{ARCSEC, DEG_PER_H};
+use crate::kernels::simulate::geometry::{ARCSEC, DEG_PER_H, earth_rate_body};
 
 /// A rate-domain parameter.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -141,15 +141,7 @@ pub fn kinematic_increment(
         (d_beta * tm.cos() * k, -d_beta * tm.sin() * k)
     };
     let (tm, bm) = (0.5 * (theta[0] + theta[1]), 0.5 * (beta[0] + beta[1]));
-    // C_n^b w_ie = R_z(-theta) R_x(-beta) w_ie.
-    let (sb, cb) = bm.sin_cos();
-    let (st, ct) = tm.sin_cos();
-    let u = [
-        earth_rate[0],
-        cb * earth_rate[1] + sb * earth_rate[2],
-        -sb * earth_rate[1] + cb * earth_rate[2],
-    ];
-    let e = [ct * u[0] + st * u[1], -st * u[0] + ct * u[1], u[2]];
+    let e = earth_rate_body(earth_rate, bm, tm);
     [ix + e[0] * dt, iy + e[1] * dt, d_theta + e[2] * dt]
 }
 
@@ -297,13 +289,8 @@ pub fn rate_regressors(
 mod tests {
     use super::*;
     use crate::kernels::simulate::geometry::{
-        DEG, earth_rate_enu, mat_mul, mat_vec, rot_x, transpose,
+        DEG, earth_rate_enu, mat_mul, mat_vec, rot_x, rot_z, transpose,
     };
-
-    fn rot_z(a: f64) -> [[f64; 3]; 3] {
-        let (s, c) = a.sin_cos();
-        [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
-    }
 
     /// The slow obvious oracle: the body rate integrated over the row by 200-point midpoint
     /// sums of the explicit kinematics.

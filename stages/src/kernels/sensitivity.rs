@@ -28,7 +28,7 @@
 //! Its error (3.7e-4 arcsec in 600 s on the dual-axis turntable) changes the regressors by a
 //! relative 2e-9: nothing. `f^n_k = C_bar_k dv_k / dt`, the row's mean specific force.
 
-use crate::kernels::simulate::geometry::{ARCSEC, DEG_PER_H};
+use crate::kernels::simulate::geometry::{ARCSEC, DEG_PER_H, mat_vec};
 use crate::kernels::strapdown::attitude::{
     Mat3, Quat, Vec3, cross, quat_mul, quat_normalize, quat_to_dcm, rotvec_to_quat,
 };
@@ -115,10 +115,6 @@ pub struct Regressors {
     pub east: Vec<Vec<f64>>,
     pub north: Vec<Vec<f64>>,
     pub up: Vec<Vec<f64>>,
-}
-
-fn mat_vec(m: &Mat3, v: Vec3) -> Vec3 {
-    std::array::from_fn(|i| m[i][0] * v[0] + m[i][1] * v[1] + m[i][2] * v[2])
 }
 
 fn mean(a: &Mat3, b: &Mat3) -> Mat3 {

@@ -3,17 +3,14 @@
 //! with the paper's errors injected (methods.md 3.5, items 1 and 2).
 
 use super::*;
-use crate::kernels::simulate::geometry::{DEG, earth_rate_enu, mat_mul, rot_x, transpose};
+use crate::kernels::simulate::geometry::{
+    DEG, earth_rate_enu, mat_mul, mat_vec, rot_x, rot_z, transpose,
+};
 use crate::kernels::simulate::simulate;
 use crate::kernels::strapdown::tests::{increments, noise_free, true_attitude};
 use crate::kernels::strapdown::{NavConfig, NavOutput, navigate};
 
 const G: f64 = 9.8;
-
-fn rot_z(a: f64) -> Mat3 {
-    let (s, c) = a.sin_cos();
-    [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
-}
 
 /// Exact increments (3-node Gauss-Legendre per row, exact to 1e-12 here) of the attitude
 /// `C(t) = R_x(b0 + w2 t) R_z(w1 t)` on a non-rotating Earth with `f^n = (0, 0, g)`.

@@ -12,7 +12,7 @@ use serde::Deserialize;
 use crate::columns::unit_in;
 use crate::io::read::ASSUMED_SCHEMA_KEY;
 use crate::kernels::gap_fill::{GridMap, bridge, grid_map};
-use crate::kernels::simulate::geometry::{mat_mul, rot_x};
+use crate::kernels::simulate::geometry::{mat_mul, rot_x, rot_z};
 use crate::kernels::strapdown::attitude::{Mat3, dcm_from_euler};
 use crate::signal::sync::SOURCE_COLUMN_KEY;
 use crate::units::Kind;
@@ -478,11 +478,6 @@ fn start_angle(values: &[f64], to_rad: f64, fs: f64) -> (f64, f64) {
     let mut d = values[1] * to_rad - a0;
     d -= (d / (2.0 * PI)).round() * 2.0 * PI;
     (a0 - d, d * fs)
-}
-
-fn rot_z(a: f64) -> Mat3 {
-    let (s, c) = a.sin_cos();
-    [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
 }
 
 fn gap_warning(map: &GridMap) -> Option<String> {

@@ -32,6 +32,7 @@ use sagnac_engine::{
 use serde::Deserialize;
 
 use crate::columns::unit_in;
+use crate::kernels::simulate::geometry::mat_vec;
 use crate::turntable::calibration::{Calibration, inverse3, table_schema_errors};
 use crate::units::Kind;
 
@@ -508,10 +509,6 @@ impl Stage for Compensate {
         }
         Ok(vec![Table::new(layout.out, batches)?])
     }
-}
-
-fn mat_vec(m: &[[f64; 3]; 3], v: [f64; 3]) -> [f64; 3] {
-    std::array::from_fn(|i| m[i][0] * v[0] + m[i][1] * v[1] + m[i][2] * v[2])
 }
 
 fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {

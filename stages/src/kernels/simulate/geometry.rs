@@ -77,6 +77,12 @@ pub fn rot_y(a: f64) -> [[f64; 3]; 3] {
     [[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]]
 }
 
+/// `R_z(a)`: active rotation about z.
+pub fn rot_z(a: f64) -> [[f64; 3]; 3] {
+    let (s, c) = a.sin_cos();
+    [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
+}
+
 /// Somigliana normal gravity (methods.md section 0), m/s^2.
 pub fn normal_gravity(latitude_deg: f64, height_m: f64) -> f64 {
     let s2 = (latitude_deg * DEG).sin().powi(2);

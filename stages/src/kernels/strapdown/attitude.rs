@@ -263,14 +263,9 @@ pub fn attitude_error(computed: &Mat3, truth: &Mat3) -> Vec3 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::kernels::simulate::geometry::{mat_mul, rot_x, rot_y, transpose};
+    use crate::kernels::simulate::geometry::{mat_mul, rot_x, rot_y, rot_z, transpose};
     use rand::{RngExt, SeedableRng};
     use rand_chacha::ChaCha8Rng;
-
-    fn rot_z(a: f64) -> Mat3 {
-        let (s, c) = a.sin_cos();
-        [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
-    }
 
     fn max_diff(a: &Mat3, b: &Mat3) -> f64 {
         let mut m: f64 = 0.0;

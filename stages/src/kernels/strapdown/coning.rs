@@ -510,21 +510,16 @@ const SQUARE: [[f64; MAX_SAMPLES]; MAX_SAMPLES] = weight_table!(square_coefficie
 #[cfg(test)]
 mod tests {
     use super::super::attitude::{
-        Mat3, Quat, attitude_error, quat_mul, quat_normalize, quat_rotate, quat_to_dcm,
-        quat_to_rotvec, rotvec_to_quat,
+        Quat, attitude_error, quat_mul, quat_normalize, quat_rotate, quat_to_dcm, quat_to_rotvec,
+        rotvec_to_quat,
     };
     use super::*;
-    use crate::kernels::simulate::geometry::{mat_mul, rot_x};
+    use crate::kernels::simulate::geometry::{mat_mul, rot_x, rot_z};
     use rand::{RngExt, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
     fn norm(v: Vec3) -> f64 {
         dot(v, v).sqrt()
-    }
-
-    fn rot_z(a: f64) -> Mat3 {
-        let (s, c) = a.sin_cos();
-        [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
     }
 
     /// Polynomial coefficients of the increments (the same fit the update uses).

@@ -3,13 +3,10 @@
 
 use super::attitude::{Mat3, attitude_error, quat_to_dcm};
 use super::*;
-use crate::kernels::simulate::geometry::{ARCSEC, C_B_A, DEG, mat_mul, mat_vec, rot_x, transpose};
+use crate::kernels::simulate::geometry::{
+    ARCSEC, C_B_A, DEG, mat_mul, mat_vec, rot_x, rot_z, transpose,
+};
 use crate::kernels::simulate::{Recording, SimParams, preset, simulate};
-
-fn rot_z(a: f64) -> Mat3 {
-    let (s, c) = a.sin_cos();
-    [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
-}
 
 /// A preset with every error off, negligible quantisation and an exact encoder (methods.md 9's
 /// sanity case), with accelerometers.
