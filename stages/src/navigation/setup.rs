@@ -51,6 +51,25 @@ pub struct EulerDeg {
     pub heading_deg: f64,
 }
 
+/// Param defaults the navigation and calibration stages share: `compensate`'s output columns.
+pub fn default_increment_columns() -> Vec<String> {
+    ["dtheta_x", "dtheta_y", "dtheta_z"]
+        .map(String::from)
+        .to_vec()
+}
+
+pub fn default_velocity_columns() -> Vec<String> {
+    ["dv_x", "dv_y", "dv_z"].map(String::from).to_vec()
+}
+
+pub fn default_time() -> String {
+    "time".into()
+}
+
+pub fn default_initial() -> InitialAttitude {
+    InitialAttitude::Named("table".into())
+}
+
 /// The navigation input parameters of a stage, borrowed from its own params.
 #[derive(Debug, Clone, Copy)]
 pub struct NavInput<'a> {
@@ -169,6 +188,54 @@ fn site_value(
     }
 }
 
+/// The site latitude of param `latitude_deg` or the file metadata, deg, with what is wrong
+/// pushed to `errors` (0 then). `why` says what needs it.
+pub fn plan_latitude(
+    param: Option<f64>,
+    schema: &Schema,
+    why: &str,
+    errors: &mut Vec<PlanError>,
+) -> f64 {
+    match site_value(param, schema, LATITUDE_KEY, "latitude_deg") {
+        Ok(l) => checked_latitude(l, schema, why, errors),
+        Err(e) => {
+            errors.push(e);
+            0.0
+        }
+    }
+}
+
+fn checked_latitude(
+    latitude: Option<f64>,
+    schema: &Schema,
+    why: &str,
+    errors: &mut Vec<PlanError>,
+) -> f64 {
+    match latitude {
+        Some(l) if l > -90.0 && l < 90.0 => l,
+        Some(l) => {
+            errors.push(
+                PlanError::invalid(format!(
+                    "latitude {l} deg (file metadata `{LATITUDE_KEY}`) is not in (-90, 90)"
+                ))
+                .at_param(Some("latitude_deg")),
+            );
+            0.0
+        }
+        // Validation without the file: its metadata is unknown, not absent.
+        None if schema.metadata().contains_key(ASSUMED_SCHEMA_KEY) => 0.0,
+        None => {
+            errors.push(
+                PlanError::invalid(format!(
+                    "no latitude: set `latitude_deg` or give the file metadata `{LATITUDE_KEY}` ({why})"
+                ))
+                .at_param(Some("latitude_deg")),
+            );
+            0.0
+        }
+    }
+}
+
 /// Plans the navigation input against `schema`: the layout, and every problem found (the
 /// caller adds its own before reporting them together).
 pub fn plan(p: &NavInput, schema: &Schema) -> (Layout, Vec<PlanError>) {
@@ -225,29 +292,12 @@ pub fn plan(p: &NavInput, schema: &Schema) -> (Layout, Vec<PlanError>) {
     let latitude = site(p.latitude_deg, LATITUDE_KEY, "latitude_deg");
     let longitude = site(p.longitude_deg, LONGITUDE_KEY, "longitude_deg");
     let height = site(p.height_m, HEIGHT_KEY, "height_m");
-    let latitude_deg = match latitude {
-        Some(l) if l > -90.0 && l < 90.0 => l,
-        Some(l) => {
-            errors.push(
-                PlanError::invalid(format!(
-                    "latitude {l} deg (file metadata `{LATITUDE_KEY}`) is not in (-90, 90)"
-                ))
-                .at_param(Some("latitude_deg")),
-            );
-            0.0
-        }
-        // Validation without the file: its metadata is unknown, not absent.
-        None if schema.metadata().contains_key(ASSUMED_SCHEMA_KEY) => 0.0,
-        None => {
-            errors.push(
-                    PlanError::invalid(format!(
-                        "no latitude: set `latitude_deg` or give the file metadata `{LATITUDE_KEY}` (the Earth rate and gravity depend on it)"
-                    ))
-                    .at_param(Some("latitude_deg")),
-                );
-            0.0
-        }
-    };
+    let latitude_deg = checked_latitude(
+        latitude,
+        schema,
+        "the Earth rate and gravity depend on it",
+        &mut errors,
+    );
     let longitude_deg = longitude.unwrap_or_else(|| {
             // A static run holds the position: the longitude labels nothing that moves.
             if p.needs_longitude {

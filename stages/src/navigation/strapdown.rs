@@ -33,11 +33,11 @@ use crate::kernels::strapdown::{Algorithm, NavConfig, NavMode, NavOutput, naviga
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct StrapdownParams {
-    #[serde(default = "default_gyros")]
+    #[serde(default = "setup::default_increment_columns")]
     pub columns: Vec<String>,
-    #[serde(default = "default_accs")]
+    #[serde(default = "setup::default_velocity_columns")]
     pub acc_columns: Vec<String>,
-    #[serde(default = "default_time")]
+    #[serde(default = "setup::default_time")]
     pub time: String,
     #[serde(default = "default_mode")]
     pub mode: String,
@@ -49,7 +49,7 @@ pub struct StrapdownParams {
     pub longitude_deg: Option<f64>,
     #[serde(default)]
     pub height_m: Option<f64>,
-    #[serde(default = "default_initial")]
+    #[serde(default = "setup::default_initial")]
     pub initial_attitude: InitialAttitude,
     #[serde(default)]
     pub inner_angle: Option<AngleSource>,
@@ -61,25 +61,11 @@ pub struct StrapdownParams {
     pub output_rate_hz: f64,
 }
 
-fn default_gyros() -> Vec<String> {
-    ["dtheta_x", "dtheta_y", "dtheta_z"]
-        .map(String::from)
-        .to_vec()
-}
-fn default_accs() -> Vec<String> {
-    ["dv_x", "dv_y", "dv_z"].map(String::from).to_vec()
-}
-fn default_time() -> String {
-    "time".into()
-}
 fn default_mode() -> String {
     "static".into()
 }
 fn default_algorithm() -> String {
     "higher".into()
-}
-fn default_initial() -> InitialAttitude {
-    InitialAttitude::Named("table".into())
 }
 fn default_output_rate() -> f64 {
     1.0

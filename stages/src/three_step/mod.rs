@@ -1,6 +1,7 @@
 //! The three-step calibration of rate-biased RLGs on a dual-axis turntable (methods.md 3): the
 //! error-model stages that turn a step's record into measurements and regressors for `rls`.
 
+pub mod motion;
 pub mod rate;
 pub mod velocity;
 

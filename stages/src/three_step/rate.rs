@@ -15,7 +15,6 @@
 //! The checks of the step's motion are those of the velocity steps: step 2 reuses the step-1
 //! record (outer axis locked), step 3b the step-3 one (outer axis turning).
 
-use std::f64::consts::TAU;
 use std::sync::Arc;
 
 use arrow::array::{ArrayRef, Float64Array};
@@ -27,15 +26,16 @@ use sagnac_engine::{
 };
 use serde::Deserialize;
 
+use super::motion::{
+    INNER_TURN_DEG, LOCKED_DEG, OUTER_TURN_DEG, first_departure, turn_deg, unwrapped_angle,
+};
 use crate::columns::unit_in;
-use crate::io::read::ASSUMED_SCHEMA_KEY;
-use crate::kernels::angle::unwrap_in_place;
 use crate::kernels::gap_fill::grid_map;
 use crate::kernels::rate_regressors::{
     RATE_PARAMETERS, RateParameter, rate_parameter, rate_regressors,
 };
 use crate::kernels::simulate::geometry::{DEG_PER_H, earth_rate_enu};
-use crate::navigation::setup::{AngleSource, LATITUDE_KEY, default_outer};
+use crate::navigation::setup::{self, AngleSource, default_outer, plan_latitude};
 use crate::signal::sync::SOURCE_COLUMN_KEY;
 use crate::units::Kind;
 
@@ -46,13 +46,6 @@ pub enum RateStep {
     ThreeB,
 }
 
-/// See `velocity.rs`: a locked outer axis moves by its encoder's resolution, and a degree is
-/// no longer the step's motion.
-const LOCKED_DEG: f64 = 1.0;
-/// Step 3b's outer axis must turn by a quarter turn at least: the x and y gyros' rates from
-/// the outer motion change sign with `cos theta` only if `theta` turns, and the outer motion
-/// must make `omega_x` large for the whole regression to be conditioned.
-const OUTER_TURN_DEG: f64 = 90.0;
 /// A block is used only if neither table rate changes across it by more than this, deg/s
 /// (the second half's mean rate against the first half's). Why: while a rate changes at
 /// `alpha`, a residual delay `d_tau` of the angles is a rate error `alpha d_tau`; `sync` leaves
@@ -68,9 +61,9 @@ const STEADY_DEG_S: f64 = 0.01;
 pub struct RateStepParams {
     #[serde(default)]
     pub parameters: Option<Vec<String>>,
-    #[serde(default = "default_gyros")]
+    #[serde(default = "setup::default_increment_columns")]
     pub columns: Vec<String>,
-    #[serde(default = "default_time")]
+    #[serde(default = "setup::default_time")]
     pub time: String,
     #[serde(default)]
     pub inner_angle: Option<String>,
@@ -82,14 +75,6 @@ pub struct RateStepParams {
     pub block_s: f64,
 }
 
-fn default_gyros() -> Vec<String> {
-    ["dtheta_x", "dtheta_y", "dtheta_z"]
-        .map(String::from)
-        .to_vec()
-}
-fn default_time() -> String {
-    "time".into()
-}
 fn default_block() -> f64 {
     1.0
 }
@@ -388,35 +373,12 @@ impl RateStepStage {
                 }
             }
         };
-        let latitude_deg = match p.latitude_deg {
-            Some(l) => l,
-            None => match schema
-                .metadata()
-                .get(LATITUDE_KEY)
-                .map(|t| t.trim().parse::<f64>())
-            {
-                Some(Ok(l)) if l > -90.0 && l < 90.0 => l,
-                Some(_) => {
-                    errors.push(
-                        PlanError::invalid(format!(
-                            "file metadata `{LATITUDE_KEY}` is not a latitude in (-90, 90); set `latitude_deg`"
-                        ))
-                        .at_param(Some("latitude_deg")),
-                    );
-                    0.0
-                }
-                None if schema.metadata().contains_key(ASSUMED_SCHEMA_KEY) => 0.0,
-                None => {
-                    errors.push(
-                        PlanError::invalid(format!(
-                            "no latitude: set `latitude_deg` or give the file metadata `{LATITUDE_KEY}` (the Earth rate is part of the kinematic rate)"
-                        ))
-                        .at_param(Some("latitude_deg")),
-                    );
-                    0.0
-                }
-            },
-        };
+        let latitude_deg = plan_latitude(
+            p.latitude_deg,
+            schema,
+            "the Earth rate is part of the kinematic rate",
+            &mut errors,
+        );
         PlanError::collect(errors)?;
         Ok(Layout {
             fs: fs.unwrap_or(1.0),
@@ -452,17 +414,6 @@ impl RateStepStage {
             format!("{}", 1.0 / self.p.block_s),
         );
         Arc::new(Schema::new_with_metadata(fields, md))
-    }
-
-    fn angle(name: &str, to_rad: f64, input: &Table, time: &[f64]) -> Result<Vec<f64>, StageError> {
-        let mut a: Vec<f64> = input.f64_values(name)?.iter().map(|x| x * to_rad).collect();
-        if let Some(k) = a.iter().position(|x| !x.is_finite()) {
-            return Err(StageError::data(format!(
-                "`{name}` is not finite at row {k}"
-            )));
-        }
-        unwrap_in_place(time, &mut a, TAU);
-        Ok(a)
     }
 }
 
@@ -503,37 +454,26 @@ impl Stage for RateStepStage {
                 p.time
             )));
         }
-        let theta = Self::angle(&layout.inner, layout.inner_to_rad, input, &time)?;
+        let theta = unwrapped_angle(input, &layout.inner, layout.inner_to_rad, &time)?;
         let beta = match &layout.outer {
-            Ok((c, f)) => Self::angle(c, *f, input, &time)?,
+            Ok((c, f)) => unwrapped_angle(input, c, *f, &time)?,
             Err(b) => vec![*b; time.len()],
         };
         // The step's motion.
-        let turn = |a: &[f64]| {
-            let (lo, hi) = a
-                .iter()
-                .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), x| {
-                    (l.min(*x), h.max(*x))
-                });
-            (hi - lo).to_degrees()
-        };
-        if turn(&theta) < 360.0 {
+        let inner_turn = turn_deg(&theta);
+        if inner_turn < INNER_TURN_DEG {
             return Err(StageError::data(format!(
                 "{}: the inner axis turns by {:.1} deg in all; the step needs it to turn",
                 kind(self.step),
-                turn(&theta)
+                inner_turn
             )));
         }
-        let outer_turn = turn(&beta);
+        let outer_turn = turn_deg(&beta);
         match self.step {
             RateStep::Two if outer_turn > LOCKED_DEG => {
-                let k = beta
-                    .iter()
-                    .position(|b| (b - beta[0]).abs().to_degrees() > LOCKED_DEG)
-                    .unwrap_or(0);
+                let t = first_departure(&beta, &time).unwrap_or(time[0]);
                 return Err(StageError::data(format!(
-                    "calib_step2 needs the outer axis locked (the step-1 record), but it moves by {outer_turn:.2} deg (from t = {:.3} s)",
-                    time[k]
+                    "calib_step2 needs the outer axis locked (the step-1 record), but it moves by {outer_turn:.2} deg (from t = {t:.3} s)"
                 )));
             }
             RateStep::ThreeB if outer_turn < OUTER_TURN_DEG => {

@@ -15,7 +15,6 @@
 //!   (methods.md 3.4). No outer motion is an error.
 //! * Both need the inner axis to turn.
 
-use std::f64::consts::TAU;
 use std::sync::Arc;
 
 use arrow::array::{ArrayRef, Float64Array};
@@ -27,7 +26,7 @@ use sagnac_engine::{
 };
 use serde::Deserialize;
 
-use crate::kernels::angle::unwrap_in_place;
+use super::motion::{INNER_TURN_DEG, OUTER_TURN_DEG, first_departure, turn_deg, unwrapped_angle};
 use crate::kernels::sensitivity::{Parameter, Setting, parameter, propagate};
 use crate::kernels::simulate::geometry::earth_rate_enu;
 use crate::kernels::strapdown::{NavConfig, NavOutput, navigate};
@@ -42,32 +41,22 @@ pub enum Step {
     Three,
 }
 
-/// The outer axis counts as locked while it moves by less than this, deg: a locked table holds
-/// its angle to the encoder's resolution (1e-4 deg), and a degree of outer motion is no longer
-/// step 1's motion: it moves `z_b` by 3600 times the arcsec tilts step 1 calibrates.
-const LOCKED_DEG: f64 = 1.0;
-/// Step 3's outer axis must turn by at least this, deg: `S_xy`'s signal grows as the square of
-/// the outer turn, and a quarter turn is where its velocity error passes the others'.
-const OUTER_TURN_DEG: f64 = 90.0;
-/// The inner axis must turn by at least one revolution for either step, deg.
-const INNER_TURN_DEG: f64 = 360.0;
-
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct VelocityStepParams {
     #[serde(default)]
     pub parameters: Option<Vec<String>>,
-    #[serde(default = "default_gyros")]
+    #[serde(default = "setup::default_increment_columns")]
     pub columns: Vec<String>,
-    #[serde(default = "default_accs")]
+    #[serde(default = "setup::default_velocity_columns")]
     pub acc_columns: Vec<String>,
-    #[serde(default = "default_time")]
+    #[serde(default = "setup::default_time")]
     pub time: String,
     #[serde(default)]
     pub latitude_deg: Option<f64>,
     #[serde(default)]
     pub height_m: Option<f64>,
-    #[serde(default = "default_initial")]
+    #[serde(default = "setup::default_initial")]
     pub initial_attitude: InitialAttitude,
     #[serde(default)]
     pub inner_angle: Option<AngleSource>,
@@ -77,20 +66,6 @@ pub struct VelocityStepParams {
     pub output_rate_hz: f64,
 }
 
-fn default_gyros() -> Vec<String> {
-    ["dtheta_x", "dtheta_y", "dtheta_z"]
-        .map(String::from)
-        .to_vec()
-}
-fn default_accs() -> Vec<String> {
-    ["dv_x", "dv_y", "dv_z"].map(String::from).to_vec()
-}
-fn default_time() -> String {
-    "time".into()
-}
-fn default_initial() -> InitialAttitude {
-    InitialAttitude::Named("table".into())
-}
 fn default_output_rate() -> f64 {
     10.0
 }
@@ -353,23 +328,8 @@ impl VelocityStep {
         let PlannedAngle::Column { name, to_rad, .. } = angle else {
             return Ok((0.0, None));
         };
-        let mut a: Vec<f64> = input.f64_values(name)?.iter().map(|x| x * to_rad).collect();
-        if let Some(k) = a.iter().position(|x| !x.is_finite()) {
-            return Err(StageError::data(format!(
-                "`{name}` is not finite at row {k}"
-            )));
-        }
-        unwrap_in_place(time, &mut a, TAU);
-        let (lo, hi) = a
-            .iter()
-            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), x| {
-                (lo.min(*x), hi.max(*x))
-            });
-        let first_move = a
-            .iter()
-            .position(|x| (x - a[0]).abs().to_degrees() > LOCKED_DEG)
-            .map(|k| time[k]);
-        Ok(((hi - lo).to_degrees(), first_move))
+        let a = unwrapped_angle(input, name, *to_rad, time)?;
+        Ok((turn_deg(&a), first_departure(&a, time)))
     }
 
     fn check_schedule(
