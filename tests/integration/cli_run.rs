@@ -4,13 +4,10 @@ use std::path::Path;
 
 use serde_json::Value;
 
-use super::common::{repo, sagnac, simulated_recording, write};
+use super::common::{recipe_path, sagnac, simulated_recording, write};
 
 fn recipe() -> String {
-    repo()
-        .join("pipelines/arw_dithered.toml")
-        .display()
-        .to_string()
+    recipe_path("arw_dithered.toml")
 }
 
 /// `sagnac run <recipe> -i <input> -o <out> [extra] --format json`: the printed summary.

@@ -35,6 +35,11 @@ pub fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
+/// The path of the recipe `pipelines/<name>` as an argument.
+pub fn recipe_path(name: &str) -> String {
+    repo().join("pipelines").join(name).display().to_string()
+}
+
 /// Simulates a short dithered recording into `dir/name` through the CLI.
 pub fn simulated_recording(dir: &Path, name: &str, sets: &[&str]) -> PathBuf {
     let mut args = vec!["simulate", "--preset", "dithered", "--out", name];

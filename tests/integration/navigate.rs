@@ -9,13 +9,10 @@ use parquet::arrow::ArrowWriter;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use serde_json::Value;
 
-use super::common::{repo, sagnac, write};
+use super::common::{recipe_path, sagnac, write};
 
 fn recipe() -> String {
-    repo()
-        .join("pipelines/navigate.toml")
-        .to_string_lossy()
-        .into_owned()
+    recipe_path("navigate.toml")
 }
 
 fn simulate(dir: &Path, out: &str, sets: &[&str]) {

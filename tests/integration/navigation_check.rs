@@ -4,13 +4,10 @@
 
 use serde_json::Value;
 
-use super::common::{repo, sagnac, write};
+use super::common::{recipe_path, sagnac, write};
 
 fn recipe() -> String {
-    repo()
-        .join("pipelines/navigation_check.toml")
-        .to_string_lossy()
-        .into_owned()
+    recipe_path("navigation_check.toml")
 }
 
 #[test]

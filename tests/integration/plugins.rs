@@ -13,7 +13,7 @@ use parquet::file::metadata::KeyValue;
 use parquet::file::properties::WriterProperties;
 use serde_json::Value;
 
-use super::common::{Output, repo, sagnac, simulated_recording, write};
+use super::common::{Output, recipe_path, repo, sagnac, simulated_recording, write};
 
 /// The plugin crates the tests load.
 const PLUGINS: &[&str] = &[
@@ -76,10 +76,7 @@ fn despike() -> String {
 }
 
 fn recipe() -> String {
-    repo()
-        .join("pipelines/arw_dithered_despiked.toml")
-        .display()
-        .to_string()
+    recipe_path("arw_dithered_despiked.toml")
 }
 
 /// A one-stage pipeline over a recording: `read` then a stage of type `kind` with `params`.

@@ -4,13 +4,10 @@
 
 use serde_json::Value;
 
-use super::common::{repo, sagnac};
+use super::common::{recipe_path, sagnac};
 
 fn recipe() -> String {
-    repo()
-        .join("pipelines/scale_factor_vs_rate.toml")
-        .to_string_lossy()
-        .into_owned()
+    recipe_path("scale_factor_vs_rate.toml")
 }
 
 #[test]

@@ -124,7 +124,15 @@ pub struct NavOutput {
 impl NavOutput {
     /// Empties every column, keeping the allocations.
     pub fn clear(&mut self) {
-        for c in [
+        for c in self.scalar_columns() {
+            c.clear();
+        }
+        self.q_bn.clear();
+    }
+
+    /// Every column but the quaternions.
+    fn scalar_columns(&mut self) -> [&mut Vec<f64>; 10] {
+        [
             &mut self.time,
             &mut self.v_e,
             &mut self.v_n,
@@ -135,10 +143,7 @@ impl NavOutput {
             &mut self.lat_deg,
             &mut self.lon_deg,
             &mut self.h_m,
-        ] {
-            c.clear();
-        }
-        self.q_bn.clear();
+        ]
     }
 
     pub fn len(&self) -> usize {
@@ -150,18 +155,7 @@ impl NavOutput {
     }
 
     fn reserve(&mut self, rows: usize) {
-        for c in [
-            &mut self.time,
-            &mut self.v_e,
-            &mut self.v_n,
-            &mut self.v_u,
-            &mut self.roll_deg,
-            &mut self.pitch_deg,
-            &mut self.heading_deg,
-            &mut self.lat_deg,
-            &mut self.lon_deg,
-            &mut self.h_m,
-        ] {
+        for c in self.scalar_columns() {
             c.reserve(rows);
         }
         self.q_bn.reserve(rows);
