@@ -12,6 +12,7 @@ use toml::Spanned;
 use toml::de::{DeTable, DeValue};
 
 use crate::diagnostic::{Diagnostic, Diagnostics, SourceFile, did_you_mean};
+use crate::repeat::{self, Carry, MAX_TIMES, Pass, RepeatGroup};
 
 /// The newest pipeline file version this engine reads.
 pub const PIPELINE_VERSION: i64 = 1;
@@ -43,7 +44,7 @@ pub struct InputRef {
 }
 
 impl InputRef {
-    fn parse(text: &str, span: Range<usize>) -> Self {
+    pub(crate) fn parse(text: &str, span: Range<usize>) -> Self {
         match text.split_once('.') {
             Some((stage, port)) => Self {
                 stage: stage.to_owned(),
@@ -116,6 +117,8 @@ pub struct StageConfig {
     pub kind_span: Range<usize>,
     pub inputs: Vec<InputRef>,
     pub params: StageParams,
+    /// Set on the instances a `[repeat]` unrolled (see [`crate::repeat`]).
+    pub pass: Option<Pass>,
 }
 
 /// A parsed pipeline file.
@@ -173,7 +176,9 @@ const TOP_KEYS: &[&str] = &[
     "stages",
     "results",
     "plugins",
+    "repeat",
 ];
+const REPEAT_KEYS: &[&str] = &["times", "stages", "carry"];
 const STAGE_KEYS: &[&str] = &["type", "inputs", "params"];
 const SETTINGS_KEYS: &[&str] = &["threads", "batch_rows"];
 
@@ -274,7 +279,7 @@ pub fn parse_pipeline(
         .get("settings")
         .map_or_else(Settings::default, |s| p.settings(s));
 
-    let mut stages = Vec::new();
+    let mut stages: Vec<StageConfig> = Vec::new();
     match root.get("stages") {
         None => p.errors.push(
             Diagnostic::new("the pipeline has no `[stages.<id>]` tables")
@@ -293,6 +298,17 @@ pub fn parse_pipeline(
                 .errors
                 .push(Diagnostic::new("`stages` must be a table").at(&source, v.span())),
         },
+    }
+
+    let groups = root.get("repeat").map(|r| p.repeat(r)).unwrap_or_default();
+    if !groups.is_empty() && p.errors.is_empty() {
+        match repeat::expand(stages, &groups, &source) {
+            Ok(expanded) => stages = expanded,
+            Err(errs) => {
+                p.errors.extend(errs);
+                stages = Vec::new();
+            }
+        }
     }
 
     let keep = root
@@ -496,6 +512,157 @@ impl Parser<'_> {
             kind_span,
             inputs,
             params,
+            pass: None,
+        })
+    }
+
+    /// `[repeat.<name>]` tables (see [`crate::repeat`]).
+    fn repeat(&mut self, v: &Spanned<DeValue<'_>>) -> Vec<RepeatGroup> {
+        let mut groups = Vec::new();
+        let DeValue::Table(t) = v.get_ref() else {
+            self.errors.push(
+                Diagnostic::new("`repeat` must be a table of `[repeat.<name>]` tables")
+                    .at(self.source, v.span()),
+            );
+            return groups;
+        };
+        for (name, body) in t {
+            let name_text = name.get_ref().to_string();
+            let DeValue::Table(body_t) = body.get_ref() else {
+                self.errors.push(
+                    Diagnostic::new(format!("repeat `{name_text}` must be a table"))
+                        .at(self.source, body.span()),
+                );
+                continue;
+            };
+            for (k, _) in body_t {
+                if !REPEAT_KEYS.contains(&k.get_ref().as_ref()) {
+                    self.unknown_key(k, REPEAT_KEYS, &format!("key in repeat `{name_text}`"));
+                }
+            }
+            let times = match body_t.get("times") {
+                None => {
+                    self.errors.push(
+                        Diagnostic::new(format!("repeat `{name_text}` has no `times`"))
+                            .at(self.source, name.span())
+                            .note("`times = 3` or `times = \"${passes}\"`"),
+                    );
+                    None
+                }
+                Some(tv) => match self.substituted(tv) {
+                    Some(toml::Value::Integer(n)) if (1..=MAX_TIMES as i64).contains(&n) => {
+                        usize::try_from(n).ok()
+                    }
+                    Some(other) => {
+                        self.errors.push(
+                            Diagnostic::new(format!(
+                                "`times` of repeat `{name_text}` must be an integer from 1 to {MAX_TIMES}, not {other}"
+                            ))
+                            .at(self.source, tv.span()),
+                        );
+                        None
+                    }
+                    None => None,
+                },
+            };
+            let mut stages = Vec::new();
+            match body_t.get("stages").map(|sv| (sv, sv.get_ref())) {
+                Some((_, DeValue::Array(items))) => {
+                    for item in items {
+                        match item.get_ref() {
+                            DeValue::String(s) => stages.push((s.to_string(), item.span())),
+                            _ => self.errors.push(
+                                Diagnostic::new("`stages` entries must be stage ids")
+                                    .at(self.source, item.span()),
+                            ),
+                        }
+                    }
+                }
+                Some((sv, _)) => self.errors.push(
+                    Diagnostic::new("`stages` must be an array of stage ids")
+                        .at(self.source, sv.span()),
+                ),
+                None => {}
+            }
+            let mut carry = Vec::new();
+            match body_t.get("carry").map(|cv| (cv, cv.get_ref())) {
+                Some((_, DeValue::Table(ct))) => {
+                    for (cname, cbody) in ct {
+                        if let Some(c) = self.carry(&name_text, cname, cbody) {
+                            carry.push(c);
+                        }
+                    }
+                }
+                Some((cv, _)) => self.errors.push(
+                    Diagnostic::new(
+                        "`carry` must be a table `{ name = { first = \"id\", then = \"id\" } }`",
+                    )
+                    .at(self.source, cv.span()),
+                ),
+                None => {}
+            }
+            if let Some(times) = times {
+                groups.push(RepeatGroup {
+                    name: name_text,
+                    name_span: name.span(),
+                    times,
+                    stages,
+                    carry,
+                });
+            }
+        }
+        groups
+    }
+
+    fn carry(
+        &mut self,
+        group: &str,
+        name: &Spanned<std::borrow::Cow<'_, str>>,
+        body: &Spanned<DeValue<'_>>,
+    ) -> Option<Carry> {
+        let name_text = name.get_ref().to_string();
+        let shape = || {
+            Diagnostic::new(format!(
+                "carried name `{name_text}` of repeat `{group}` must be `{{ first = \"id\", then = \"id\" }}`"
+            ))
+        };
+        let DeValue::Table(t) = body.get_ref() else {
+            self.errors.push(shape().at(self.source, body.span()));
+            return None;
+        };
+        for (k, _) in t {
+            if !["first", "then"].contains(&k.get_ref().as_ref()) {
+                self.unknown_key(
+                    k,
+                    &["first", "then"],
+                    &format!("key of carried `{name_text}`"),
+                );
+            }
+        }
+        let mut get = |key: &str| match t.get(key) {
+            Some(v) => match v.get_ref() {
+                DeValue::String(s) => Some(InputRef::parse(s, v.span())),
+                _ => {
+                    self.errors.push(shape().at(self.source, v.span()));
+                    None
+                }
+            },
+            None => {
+                self.errors.push(
+                    shape()
+                        .at(self.source, name.span())
+                        .label(format!("no `{key}`")),
+                );
+                None
+            }
+        };
+        let first = get("first");
+        let then = get("then");
+        Some(Carry {
+            name: name_text,
+            span: name.span(),
+            first: first?,
+            then: then?,
         })
     }
 

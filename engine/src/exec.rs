@@ -838,4 +838,44 @@ mod tests {
         assert!(err.contains("internal error in stage `a`"), "{err}");
         assert!(err.contains("planned [x: Float64]"), "{err}");
     }
+
+    #[test]
+    fn a_repeat_feeds_each_pass_the_one_before_and_keeps_only_the_last_unless_asked() {
+        let text = "version = 1\n[vars]\npasses = 3\n\
+            [stages.src]\ntype = \"count\"\nparams = { n = 10 }\n\
+            [stages.step]\ntype = \"add_one\"\ninputs = [\"current\"]\n\
+            [repeat.pass]\ntimes = \"${passes}\"\nstages = [\"step\"]\n\
+            carry = { current = { first = \"src\", then = \"step\" } }\n";
+        let (out, _) = run(text, 2);
+        let out = out.unwrap();
+        let names: Vec<&str> = out.results.iter().map(|(n, _)| n.as_str()).collect();
+        assert_eq!(
+            names,
+            ["step"],
+            "earlier passes are not results by themselves"
+        );
+        assert_eq!(out.results[0].1.f64_values("x").unwrap()[9], 12.0);
+        let kept = format!("{text}[results]\nkeep = [\"step#1\", \"step\"]\n");
+        let (out, _) = run(&kept, 1);
+        let out = out.unwrap();
+        let names: Vec<&str> = out.results.iter().map(|(n, _)| n.as_str()).collect();
+        assert_eq!(names, ["step#1", "step"]);
+        assert_eq!(out.results[0].1.f64_values("x").unwrap()[9], 10.0);
+    }
+
+    #[test]
+    fn a_bad_param_in_a_repeated_stage_is_reported_once() {
+        let text = "version = 1\n\
+            [stages.src]\ntype = \"count\"\nparams = { n = 10 }\n\
+            [stages.step]\ntype = \"add_one\"\ninputs = [\"current\"]\nparams = { lie = 3 }\n\
+            [repeat.pass]\ntimes = 4\nstages = [\"step\"]\n\
+            carry = { current = { first = \"src\", then = \"step\" } }\n";
+        let peak = Arc::new(AtomicUsize::new(0));
+        let reg = registry(&peak);
+        let config =
+            parse_pipeline(&SourceFile::new("t.toml", text), &[], UnsetVars::Error).unwrap();
+        let err = plan_pipeline(config, &reg, &CreateCtx::default()).unwrap_err();
+        assert_eq!(err.0.len(), 1, "{err}");
+        assert!(err.to_string().contains("stage `step` (add_one)"), "{err}");
+    }
 }

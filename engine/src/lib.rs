@@ -17,6 +17,7 @@ pub mod owned_column;
 pub mod plan;
 pub mod plugin;
 pub mod registry;
+pub mod repeat;
 pub mod runner;
 pub mod schema;
 pub mod stage;

@@ -55,7 +55,15 @@ pub fn plan_pipeline(
     let mut created: Vec<Option<Box<dyn Stage>>> = Vec::with_capacity(config.stages.len());
 
     for sc in &config.stages {
+        // The passes of a repeat share their type and params: their problems are the first
+        // pass's.
+        let first_pass = sc.pass.as_ref().is_none_or(|p| p.index == 1);
         let Some(factory) = registry.get(&sc.kind) else {
+            if !first_pass {
+                docs.push(None);
+                created.push(None);
+                continue;
+            }
             let mut d = Diagnostic::new(format!("unknown stage type `{}`", sc.kind))
                 .at(&src, sc.kind_span.clone());
             d = match did_you_mean(&sc.kind, registry.kinds()) {
@@ -71,17 +79,21 @@ pub fn plan_pipeline(
         docs.push(Some(doc));
         let key_errors = check_param_keys(sc, doc, &src);
         if !key_errors.is_empty() {
-            errors.extend(key_errors);
+            if first_pass {
+                errors.extend(key_errors);
+            }
             created.push(None);
             continue;
         }
         match factory.create(&sc.params, ctx) {
             Ok(stage) => created.push(Some(stage)),
             Err(errs) => {
-                errors.extend(
-                    errs.into_iter()
-                        .map(|e| param_diagnostic(sc, doc, &e, &src)),
-                );
+                if first_pass {
+                    errors.extend(
+                        errs.into_iter()
+                            .map(|e| param_diagnostic(sc, doc, &e, &src)),
+                    );
+                }
                 created.push(None);
             }
         }
@@ -261,7 +273,8 @@ fn param_diagnostic(
         } else {
             format!(" `{}`", e.path)
         },
-        sc.id,
+        // The passes of a repeat share the params written for the stage in the file.
+        sc.pass.as_ref().map_or(&sc.id, |p| &p.stage),
         doc.kind,
         e.message
     ))
@@ -294,6 +307,15 @@ fn result_refs(config: &PipelineConfig, stages: &[PlannedStage], graph: &Graph) 
     };
     let mut out: Vec<ResultRef> = Vec::new();
     for (node, st) in stages.iter().enumerate() {
+        // What an earlier pass of a repeat leaves unread is the last pass's business: only
+        // `keep` makes it a result (`id#k`).
+        if config.stages[node]
+            .pass
+            .as_ref()
+            .is_some_and(|p| p.index < p.of)
+        {
+            continue;
+        }
         for port in 0..st.port_names.len() {
             if graph.consumers(node, port).is_empty() {
                 out.push(ResultRef {
