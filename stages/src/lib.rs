@@ -49,6 +49,7 @@ pub fn register_all(registry: &mut Registry) -> Result<(), DuplicateStage> {
     registry.register(three_step::rate::factory(
         three_step::rate::RateStep::ThreeB,
     ))?;
+    registry.register(three_step::update::factory())?;
     registry.register(noise::allan::factory())?;
     registry.register(noise::allan_fit::factory())?;
     registry.register(report::compare::factory())?;

@@ -1,6 +1,6 @@
 //! Sources and sinks: recordings in Parquet and CSV, tables to files, and the simulator.
 
-mod common;
+pub(crate) mod common;
 mod parquet_columns;
 pub mod read;
 pub mod recording;

@@ -59,7 +59,7 @@ pub enum RateParameter {
 }
 
 /// Every rate-domain parameter, with its name and unit.
-pub const RATE_PARAMETERS: [(&str, RateParameter, &str); 17] = [
+pub const RATE_PARAMETERS: [(&str, RateParameter, &str); 19] = [
     ("dK_x", RateParameter::ScaleFactor(0), "ppm"),
     ("dK_y", RateParameter::ScaleFactor(1), "ppm"),
     ("dK_z", RateParameter::ScaleFactor(2), "ppm"),
@@ -77,6 +77,8 @@ pub const RATE_PARAMETERS: [(&str, RateParameter, &str); 17] = [
     ("s1_x", RateParameter::Sin1(0), "deg/h"),
     ("c1_y", RateParameter::Cos1(1), "deg/h"),
     ("s1_y", RateParameter::Sin1(1), "deg/h"),
+    ("c1_z", RateParameter::Cos1(2), "deg/h"),
+    ("s1_z", RateParameter::Sin1(2), "deg/h"),
 ];
 
 /// The parameter of a name in [`RATE_PARAMETERS`].

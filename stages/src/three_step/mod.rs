@@ -3,11 +3,14 @@
 
 pub mod motion;
 pub mod rate;
+pub mod update;
 pub mod velocity;
 
 #[cfg(test)]
 mod rate_tests;
 #[cfg(test)]
 mod test_support;
+#[cfg(test)]
+mod update_tests;
 #[cfg(test)]
 mod velocity_tests;

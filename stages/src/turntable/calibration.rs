@@ -31,7 +31,7 @@ pub const PARAMETERS: [&str; 11] = [
 ];
 
 /// Canonical unit of each parameter, by its index in [`PARAMETERS`].
-fn canonical_unit(i: usize) -> &'static str {
+pub fn canonical_unit(i: usize) -> &'static str {
     match i {
         0..=2 => "ppm",
         3..=7 => "arcsec",
@@ -183,6 +183,14 @@ impl Calibration {
     /// A TOML (`.toml`) or JSON (anything else) file; every error names the path.
     pub fn from_file(path: &Path) -> Result<Self, Vec<String>> {
         let at = |m: String| format!("{}: {m}", path.display());
+        if path
+            .extension()
+            .is_some_and(|e| e.eq_ignore_ascii_case("parquet"))
+        {
+            return read_parquet(path)
+                .map_err(|e| vec![at(e)])
+                .and_then(|t| Self::from_table(&t).map_err(|e| e.into_iter().map(at).collect()));
+        }
         let text = std::fs::read_to_string(path).map_err(|e| vec![at(e.to_string())])?;
         let is_toml = path
             .extension()
@@ -235,6 +243,23 @@ impl Calibration {
         }
     }
 
+    /// The values in the order of [`PARAMETERS`].
+    pub fn values(&self) -> [f64; 11] {
+        let (k, g, e) = (self.dk_ppm, self.gamma_arcsec, self.eps_deg_h);
+        [
+            k[0], k[1], k[2], g[0], g[1], g[2], g[3], g[4], e[0], e[1], e[2],
+        ]
+    }
+
+    /// The calibration of values in the order of [`PARAMETERS`].
+    pub fn from_values(v: [f64; 11]) -> Self {
+        Self {
+            dk_ppm: [v[0], v[1], v[2]],
+            gamma_arcsec: [v[3], v[4], v[5], v[6], v[7]],
+            eps_deg_h: [v[8], v[9], v[10]],
+        }
+    }
+
     /// True when every parameter is 0 (the identity compensation).
     pub fn is_zero(&self) -> bool {
         *self == Self::default()
@@ -262,7 +287,8 @@ impl Calibration {
 }
 
 /// The factor from `unit` to the canonical unit of parameter `i`, or why not.
-fn convert(i: usize, unit: &str) -> Result<f64, String> {
+/// The factor from `unit` to the canonical unit of parameter `i` (of [`PARAMETERS`]).
+pub fn convert(i: usize, unit: &str) -> Result<f64, String> {
     let (kind, canonical) = match i {
         0..=2 => {
             return if unit.trim() == "ppm" {
@@ -318,6 +344,19 @@ fn json_rows(rows: &[Value]) -> Result<Vec<Row>, Vec<String>> {
     } else {
         Err(errors)
     }
+}
+
+/// A whole Parquet file as a table (a calibration is a few rows).
+fn read_parquet(path: &Path) -> Result<Table, String> {
+    let file = std::fs::File::open(path).map_err(|e| e.to_string())?;
+    let builder = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
+        .map_err(|e| format!("not a readable Parquet file: {e}"))?;
+    let schema = builder.schema().clone();
+    let reader = builder.build().map_err(|e| e.to_string())?;
+    let batches = reader
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| e.to_string())?;
+    Table::new(schema, batches).map_err(|e| e.to_string())
 }
 
 /// What is wrong with a schema for [`Calibration::from_table`] (empty when nothing).

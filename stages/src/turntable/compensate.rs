@@ -32,6 +32,7 @@ use sagnac_engine::{
 use serde::Deserialize;
 
 use crate::columns::unit_in;
+use crate::io::common::is_unset;
 use crate::kernels::simulate::geometry::mat_vec;
 use crate::turntable::calibration::{Calibration, inverse3, table_schema_errors};
 use crate::units::Kind;
@@ -118,7 +119,7 @@ pub fn factory() -> TypedFactory<CompensateParams> {
         outputs: vec![PortDoc::new("main", "the input with dtheta_x, dtheta_y, dtheta_z (rad) in place of the gyro columns and dv_x, dv_y, dv_z (m/s) in place of the accelerometer columns: compensated b-frame increments per row")],
         example: "[stages.comp]\ntype = \"compensate\"\ninputs = [\"rad\"]\nparams = { dithered = \"dithered.toml\", residual = { dK_x = 9.0, gamma_xz = 3.0, eps_z = 0.02 } }\n".into(),
     };
-    TypedFactory::new(doc, |p: CompensateParams, _ctx: &CreateCtx| {
+    TypedFactory::new(doc, |p: CompensateParams, ctx: &CreateCtx| {
         let mut errors = Vec::new();
         if p.columns.len() != 3 {
             errors.push(ParamError::new("columns", "needs the three gyro columns"));
@@ -176,6 +177,10 @@ pub fn factory() -> TypedFactory<CompensateParams> {
                 None => Cal::Fixed(Ok(Calibration::default())),
                 // A recipe's default for an optional calibration file (`--set` replaces it).
                 Some(Source::Path(path)) if path == "none" => {
+                    Cal::Fixed(Ok(Calibration::default()))
+                }
+                // Validating without `--set`: the file is not known yet.
+                Some(Source::Path(path)) if ctx.offline && is_unset(path) => {
                     Cal::Fixed(Ok(Calibration::default()))
                 }
                 Some(Source::Path(path)) if path == "input" => Cal::Input,
