@@ -237,3 +237,44 @@ fn records_of_the_wrong_step_and_missing_records_are_refused_by_name() {
         o.stderr
     );
 }
+
+#[test]
+fn the_estimate_of_simulated_step_records_halves_the_free_inertial_velocity_error() {
+    // The navigation check fed by this recipe's own result: step records with every
+    // error and noise of the presets (the step-3 record with its outer axis reversing), then
+    // an hour of the navigation preset navigated with the dithered calibration only (here the
+    // identity) and with the estimate, read from its Parquet file as it is.
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    simulate(d, "step1", "step1.parquet", &["seed=21"]);
+    simulate(d, "step3", "step3.parquet", &["seed=22", REVERSING_OUTER]);
+    calibrate(d, &[]);
+    simulate(d, "navigation", "nav.parquet", &["seed=23"]);
+    let check = recipe_path("navigation_check.toml");
+    let o = sagnac(
+        d,
+        &[
+            "run",
+            &check,
+            "--input",
+            "nav.parquet",
+            "--set",
+            "calibration=cal/estimate.parquet",
+            "--out",
+            "nav",
+            "--format",
+            "json",
+        ],
+    );
+    assert_eq!(o.code, 0, "{}", o.stderr);
+    let s: Value = serde_json::from_str(&o.stdout).unwrap();
+    let rows = s["results"]["navigation_check"].as_array().unwrap();
+    let rms = |k: usize| rows[k]["rms_v_horizontal"].as_f64().unwrap();
+    eprintln!(
+        "horizontal velocity error RMS over the hour: {:.3} m/s dithered only, {:.3} m/s with the estimate",
+        rms(0),
+        rms(1)
+    );
+    // Measured 10.72 and 2.08 m/s.
+    assert!(rms(1) <= 0.5 * rms(0), "{} vs {}", rms(1), rms(0));
+}

@@ -4,6 +4,7 @@
 mod arw_dithered;
 mod arw_rate_biased;
 mod calibration_3step;
+mod calibration_study;
 mod cli_inspect;
 mod cli_run;
 mod cli_validate;

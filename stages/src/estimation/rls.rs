@@ -40,6 +40,7 @@ use sagnac_engine::{
 };
 use serde::Deserialize;
 
+use crate::kernels::random_walk_score::{ScoreScratch, Walk, add_score_covariance};
 use crate::kernels::rls::{Rls, RlsScratch};
 
 /// Below this information a state counts as not observable (the data removed less than 1 %
@@ -116,7 +117,20 @@ pub struct MeasurementParams {
     /// One column per state; default `"{column}.{state}"`.
     #[serde(default)]
     pub regressors: Option<Vec<String>>,
+    /// Random-walk part of the noise, column unit per sqrt(s); default: the column's field
+    /// metadata `random_walk`, else none.
+    #[serde(default)]
+    pub random_walk: Option<f64>,
+    /// Integrated-random-walk part, column unit per s^(3/2); default: the field metadata
+    /// `integrated_random_walk`, else none.
+    #[serde(default)]
+    pub integrated_random_walk: Option<f64>,
 }
+
+/// Field metadata keys a stage that makes a measurement column uses to say how its noise
+/// walks (see [`MeasurementParams::random_walk`]).
+pub const RANDOM_WALK_KEY: &str = "random_walk";
+pub const INTEGRATED_RANDOM_WALK_KEY: &str = "integrated_random_walk";
 
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -154,7 +168,7 @@ pub fn factory() -> TypedFactory<RlsParams> {
         summary: "Recursive least squares (methods.md 3.0, paper Eq. 12) of named states from measurement columns and their regressor columns: one update per used row with the row's measurements z, regressors H (one column per measurement and state) and the given noise; prior x0 = initial, P0 = diag(prior^2); forgetting factor lambda (an effective window of 1/(1-lambda) rows); Joseph-form covariance update. Non-finite values in a used row are an error (leave such rows out with `where`); a state the data leave with less than 1 % of its prior variance removed is reported as not observable.".into(),
         params: vec![
             ParamDoc::required("states", "[{ name, unit, prior, initial }]", "the unknowns: `name`, `unit` (text for the outputs, default \"\"), `prior` (prior std in that unit, > 0; a generous bound, not a huge number: the covariance form loses digits to a prior far wider than the data, 7e-11 of relative precision at 1.4e5 times the final std and 1e-7 at 5e6 in the kernel's test), `initial` (prior mean, default 0)"),
-            ParamDoc::required("measurements", "[{ column, noise, regressors }]", "the measured columns (Float64): `column`, `noise` (std in the column's unit, > 0), `regressors` (one Float64 column per state, in the order of `states`; default `\"<column>.<state>\"`, e.g. `v_e.dK_z`)"),
+            ParamDoc::required("measurements", "[{ column, noise, regressors, random_walk, integrated_random_walk }]", "the measured columns (Float64): `column`, `noise` (std in the column's unit, > 0), `regressors` (one Float64 column per state, in the order of `states`; default `\"<column>.<state>\"`, e.g. `v_e.dK_z`), `random_walk` (column unit per sqrt(s)) and `integrated_random_walk` (per s^(3/2)): noise that walks, as a navigation's velocity errors integrate the gyros' angle random walk; default the column's field metadata of those names (the step stages set it), else none"),
             ParamDoc::optional("forgetting", "float", "1", "forgetting factor lambda in (0, 1]; 1 = ordinary least squares over all used rows"),
             ParamDoc::optional("time", "string", "\"time\"", "the time column (Float64), copied to the history and residuals"),
             ParamDoc::optional("decimate", "integer", "1", "use rows 0, k, 2k, ... (by row index)"),
@@ -163,7 +177,7 @@ pub fn factory() -> TypedFactory<RlsParams> {
         inputs: vec![PortDoc::new("in", "a table with the time, the measurement and the regressor columns (Float64)")],
         optional_inputs: 0,
         outputs: vec![
-            PortDoc::new("estimate", "one row per state: `parameter`, `value`, `std` (`std_model` times `noise_scale`), `std_model` (the white-noise std of the given `noise`), `prior_std` (in the state's unit), `unit`, `information` (1 - (std_model/prior_std)^2: the fraction of the prior variance the data removed; 0 = the data say nothing, negative = forgetting let the variance grow past the prior), `noise_scale` (>= 1: how much the innovations' size and serial correlation say the white-noise std understates)"),
+            PortDoc::new("estimate", "one row per state: `parameter`, `value`, `std` (`std_model` times `noise_scale`), `std_model` (the white-noise std of the given `noise`), `prior_std` (in the state's unit), `unit`, `information` (1 - (std_model/prior_std)^2: the fraction of the prior variance the data removed; 0 = the data say nothing, negative = forgetting let the variance grow past the prior), `noise_scale` (>= 1: how much the innovations' size and serial correlation say the white-noise std understates), `std_walk` (the std the measurements' given random-walk noise makes, white part included; null without one); `std` is the larger of `std_model` times `noise_scale` and `std_walk`"),
             PortDoc::new("history", "one row per update: `time`, then for every state `<name>` and `<name>_std` (state's unit) after the update (the convergence curves)"),
             PortDoc::new("residuals", "one row per update: `time`, then for every measurement the innovation z - H x before the update (named like the measurement column, same unit) and its predicted std `<column>_std`, sqrt of the diagonal of H P H^T / lambda + R"),
         ],
@@ -396,6 +410,7 @@ impl RlsStage {
             Field::new("unit", DataType::Utf8, false),
             f64_field("information", None),
             f64_field("noise_scale", None),
+            Field::new("std_walk", DataType::Float64, true),
         ]);
         let time = f64_field("time", units.time.as_deref());
         let mut history = vec![time.clone()];
@@ -474,6 +489,30 @@ impl Stage for RlsStage {
         let initial: Vec<f64> = p.states.iter().map(|s| s.initial).collect();
         let prior: Vec<f64> = p.states.iter().map(|s| s.prior).collect();
         let r: Vec<f64> = p.measurements.iter().map(|c| c.noise * c.noise).collect();
+        // The measurements' random-walk noise, from the params or the columns' metadata.
+        let walks: Vec<(f64, f64)> = p
+            .measurements
+            .iter()
+            .map(|mp| {
+                let md = input
+                    .schema()
+                    .field_with_name(&mp.column)
+                    .map(|f| f.metadata().clone())
+                    .unwrap_or_default();
+                let from_md = |key: &str| md.get(key).and_then(|v| v.parse::<f64>().ok());
+                (
+                    mp.random_walk
+                        .or_else(|| from_md(RANDOM_WALK_KEY))
+                        .unwrap_or(0.0),
+                    mp.integrated_random_walk
+                        .or_else(|| from_md(INTEGRATED_RANDOM_WALK_KEY))
+                        .unwrap_or(0.0),
+                )
+            })
+            .collect();
+        let walking = walks.iter().any(|&(a, b)| a > 0.0 || b > 0.0);
+        // Per measurement, per used row, H^T R^-1 (n values): the score's weights.
+        let mut scores: Vec<Vec<f64>> = vec![Vec::new(); if walking { m } else { 0 }];
         let mut rls = Rls::new(&initial, &prior, p.forgetting)
             .map_err(|e| StageError::Internal(e.to_string()))?;
         let mut scratch = RlsScratch::new(n, m);
@@ -507,6 +546,9 @@ impl Stage for RlsStage {
             }
             rls.update(&h, &z, &r, &mut scratch)
                 .map_err(|e| StageError::data(format!("row {k} (t = {t}): {e}")))?;
+            for (a, g) in scores.iter_mut().enumerate() {
+                g.extend(h[a * n..(a + 1) * n].iter().map(|x| x / r[a]));
+            }
             hist_time.push(t);
             for j in 0..n {
                 hist[2 * j].push(rls.x()[j]);
@@ -564,7 +606,58 @@ impl Stage for RlsStage {
                 scale = scale.max(f);
             }
         }
-        let std: Vec<f64> = std_model.iter().map(|s| s * scale).collect();
+        // With the noise's walks given: the estimate's covariance P Cov(H^T R^-1 n) P
+        // (kernels::random_walk_score) on top of the white part. Only for lambda = 1, where
+        // the estimate is the least-squares one; the std is the larger of the two readings.
+        let std_walk: Option<Vec<f64>> = (walking && p.forgetting == 1.0).then(|| {
+            let mut cov_s = vec![0.0; n * n];
+            let mut sc = ScoreScratch::new(n);
+            let step = if hist_time.len() > 1 {
+                hist_time[1] - hist_time[0]
+            } else {
+                0.0
+            };
+            let t0 = time
+                .first()
+                .map_or(hist_time[0], |t| t - step / p.decimate as f64);
+            for (g, &(rw, irw)) in scores.iter().zip(&walks) {
+                let walk = Walk {
+                    random_walk: rw,
+                    integrated: irw,
+                };
+                add_score_covariance(
+                    &hist_time,
+                    t0.min(hist_time[0]),
+                    g,
+                    walk,
+                    &mut sc,
+                    &mut cov_s,
+                );
+            }
+            let pm = rls.p();
+            (0..n)
+                .map(|j| {
+                    let mut v = 0.0;
+                    for i in 0..n {
+                        for l in 0..n {
+                            v += pm[j * n + i] * cov_s[i * n + l] * pm[l * n + j];
+                        }
+                    }
+                    (std_model[j].powi(2) + v).sqrt()
+                })
+                .collect()
+        });
+        if walking && p.forgetting != 1.0 {
+            ctx.warn("the measurements' random-walk noise is used only without forgetting (forgetting = 1): `std` is the innovations' reading alone");
+        }
+        let std: Vec<f64> = std_model
+            .iter()
+            .enumerate()
+            .map(|(j, s)| {
+                let white = s * scale;
+                std_walk.as_ref().map_or(white, |w| white.max(w[j]))
+            })
+            .collect();
         let information: Vec<f64> = std_model
             .iter()
             .zip(&prior)
@@ -595,6 +688,11 @@ impl Stage for RlsStage {
             )),
             col(information),
             col(vec![scale; n]),
+            Arc::new(Float64Array::from(
+                (0..n)
+                    .map(|j| std_walk.as_ref().map(|w| w[j]))
+                    .collect::<Vec<_>>(),
+            )),
         ];
         let history: Vec<ArrayRef> = std::iter::once(hist_time.clone())
             .chain(hist)

@@ -573,3 +573,88 @@ fn white_noise_of_the_stated_size_leaves_the_std_alone() {
         "{warnings:?}"
     );
 }
+
+/// One measurement `z = a t^2/2 + b cos(3 t) + n`, `n` white (std 0.01) plus an integrated
+/// random walk of intensity `q`; the field metadata says so when `say` is true.
+fn walking(seed: u64, q: f64, say: bool) -> Table {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut normal = || -> f64 { StandardNormal.sample(&mut rng) };
+    let rows = 400;
+    let dt = 0.5;
+    let (mut w, mut int) = (0.0, 0.0);
+    let (mut t_col, mut z, mut h_a, mut h_b) = (vec![], vec![], vec![], vec![]);
+    for k in 1..=rows {
+        let t = f64::from(k) * dt;
+        w += q * dt.sqrt() * normal();
+        int += w * dt;
+        let (ra, rb) = (t * t / 2.0, (3.0 * t).cos());
+        t_col.push(t);
+        z.push(2.0 * ra + 0.5 * rb + int + 0.01 * normal());
+        h_a.push(ra);
+        h_b.push(rb);
+    }
+    let mut z_field = Field::new("z", DataType::Float64, false);
+    if say {
+        z_field = z_field.with_metadata(std::collections::HashMap::from([(
+            super::rls::INTEGRATED_RANDOM_WALK_KEY.to_owned(),
+            format!("{q:e}"),
+        )]));
+    }
+    let schema: SchemaRef = Arc::new(Schema::new(vec![
+        Field::new("time", DataType::Float64, false),
+        z_field,
+        Field::new("z.a", DataType::Float64, false),
+        Field::new("z.b", DataType::Float64, false),
+    ]));
+    let cols: Vec<ArrayRef> = [t_col, z, h_a, h_b]
+        .into_iter()
+        .map(|v| Arc::new(Float64Array::from(v)) as ArrayRef)
+        .collect();
+    Table::from_columns(schema, &cols, 1024).unwrap()
+}
+
+#[test]
+fn a_walking_noise_model_covers_a_slow_state_that_a_white_one_does_not() {
+    // 300 seeds: the error of `a` (regressor t^2/2, the bias of a velocity step) inside
+    // 2 reported std in about 95 % of them with the walk given (binomial 3-sigma band), where
+    // the white model (with its innovation scaling) covers far less.
+    let params = "states = [{ name = \"a\", prior = 100.0 }, { name = \"b\", prior = 100.0 }]\nmeasurements = [{ column = \"z\", noise = 0.01 }]";
+    let q = 1e-3;
+    let (mut walk_in, mut white_in, seeds) = (0u32, 0u32, 300u32);
+    for seed in 0..seeds {
+        for say in [true, false] {
+            let (out, _) =
+                run_stage(&factory(), params, &[walking(u64::from(seed), q, say)]).unwrap();
+            let est = &out[0];
+            let value = est.f64_values("value").unwrap()[0];
+            let std = est.f64_values("std").unwrap()[0];
+            let walk = est.column("std_walk").unwrap();
+            assert_eq!(walk.is_null(0), !say, "std_walk only with a walk");
+            let inside = (value - 2.0).abs() <= 2.0 * std;
+            if say {
+                walk_in += u32::from(inside);
+            } else {
+                white_in += u32::from(inside);
+            }
+        }
+    }
+    let f = f64::from(walk_in) / f64::from(seeds);
+    let band = 3.0 * (0.95 * 0.05 / f64::from(seeds)).sqrt();
+    eprintln!(
+        "inside 2 std: {f:.3} with the walk, {:.3} white",
+        f64::from(white_in) / f64::from(seeds)
+    );
+    assert!((f - 0.95).abs() < band, "{f}");
+    assert!((f64::from(white_in) / f64::from(seeds)) < 0.8, "{white_in}");
+    // The parameter names the walk directly, as the metadata does.
+    let p2 = params.replace(
+        "noise = 0.01 }",
+        &format!("noise = 0.01, integrated_random_walk = {q:e} }}"),
+    );
+    let (a, _) = run_stage(&factory(), &p2, &[walking(1, q, false)]).unwrap();
+    let (b, _) = run_stage(&factory(), params, &[walking(1, q, true)]).unwrap();
+    assert_eq!(
+        a[0].f64_values("std").unwrap(),
+        b[0].f64_values("std").unwrap()
+    );
+}

@@ -15,6 +15,7 @@ pub mod motion;
 pub mod phasor;
 pub mod polynomial_trend;
 pub mod quantisation_check;
+pub mod random_walk_score;
 pub mod rate_regressors;
 pub mod revolution;
 pub mod rls;

@@ -27,6 +27,7 @@ use sagnac_engine::{
 use serde::Deserialize;
 
 use super::motion::{INNER_TURN_DEG, OUTER_TURN_DEG, first_departure, turn_deg, unwrapped_angle};
+use crate::estimation::rls::{INTEGRATED_RANDOM_WALK_KEY, RANDOM_WALK_KEY};
 use crate::kernels::sensitivity::{Parameter, Setting, parameter, propagate};
 use crate::kernels::simulate::geometry::earth_rate_enu;
 use crate::kernels::strapdown::{NavConfig, NavOutput, navigate};
@@ -64,7 +65,14 @@ pub struct VelocityStepParams {
     pub outer_angle: Option<AngleSource>,
     #[serde(default = "default_output_rate")]
     pub output_rate_hz: f64,
+    #[serde(default)]
+    pub arw_deg_rth: Option<f64>,
+    #[serde(default)]
+    pub vrw_ug_rthz: Option<f64>,
 }
+
+/// Standard gravity, m/s^2: the walks' intensities need only its size.
+const G0: f64 = 9.806_65;
 
 fn default_output_rate() -> f64 {
     10.0
@@ -175,6 +183,20 @@ pub fn factory(step: Step) -> TypedFactory<VelocityStepParams> {
                 "measurement rows per second (methods.md 3.0: 1 to 10 Hz)",
             )
             .unit("Hz"),
+            ParamDoc::optional(
+                "arw_deg_rth",
+                "float",
+                "none",
+                "the gyros' angle random walk N (b-frame, per axis; from an Allan analysis such as `arw_rate_biased.toml`): the velocity errors integrate the attitude's random walk, an integrated random walk of g N, written to v_e's and v_n's field metadata `integrated_random_walk` (m/s^1.5) for `rls`'s std",
+            )
+            .unit("deg/sqrt(h)"),
+            ParamDoc::optional(
+                "vrw_ug_rthz",
+                "float",
+                "none",
+                "the accelerometers' velocity random walk: a random walk of the velocity errors, field metadata `random_walk` (m/s/sqrt(s))",
+            )
+            .unit("ug/sqrt(Hz)"),
         ],
         inputs: vec![PortDoc::new(
             "in",
@@ -234,6 +256,14 @@ pub fn factory(step: Step) -> TypedFactory<VelocityStepParams> {
                 None
             }
         };
+        for (name, v) in [
+            ("arw_deg_rth", p.arw_deg_rth),
+            ("vrw_ug_rthz", p.vrw_ug_rthz),
+        ] {
+            if v.is_some_and(|v| !(v.is_finite() && v >= 0.0)) {
+                errors.push(ParamError::new(name, "must be a finite number >= 0"));
+            }
+        }
         if !(p.output_rate_hz.is_finite() && p.output_rate_hz > 0.0) {
             errors.push(ParamError::new("output_rate_hz", "must be positive"));
         }
@@ -294,10 +324,29 @@ impl VelocityStep {
     }
 
     fn schema(&self, input: &Schema) -> SchemaRef {
+        // How the velocity errors' noise walks (kernels::random_walk_score): the attitude's
+        // random walk N enters as g N integrated once more, the accelerometers' as it is.
+        let mut walk = std::collections::HashMap::new();
+        if let Some(n) = self.p.arw_deg_rth {
+            let n_rad = n.to_radians() / 60.0;
+            walk.insert(
+                INTEGRATED_RANDOM_WALK_KEY.to_owned(),
+                format!("{:e}", G0 * n_rad),
+            );
+        }
+        if let Some(v) = self.p.vrw_ug_rthz {
+            walk.insert(RANDOM_WALK_KEY.to_owned(), format!("{:e}", v * 1e-6 * G0));
+        }
+        let velocity = |name: &str| {
+            let f = field(name, DataType::Float64, Some("m/s"));
+            let mut md = f.metadata().clone();
+            md.extend(walk.clone());
+            f.with_metadata(md)
+        };
         let mut fields: Vec<Field> = vec![
             field("time", DataType::Float64, Some("s")),
-            field("v_e", DataType::Float64, Some("m/s")),
-            field("v_n", DataType::Float64, Some("m/s")),
+            velocity("v_e"),
+            velocity("v_n"),
         ];
         for axis in ["v_e", "v_n"] {
             for (name, par) in self.names.iter().zip(&self.params) {

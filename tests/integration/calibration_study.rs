@@ -1,0 +1,199 @@
+//! Monte Carlo of `pipelines/calibration_3step.toml` (methods.md 3.5 item 4): pairs of step-1
+//! and step-3 records drawn over the conditions a lab's differ in (pulse weight, turntable
+//! delay, ARW, the inner axis's start angle, the outer axis turning one way or reversing,
+//! bias instability), each calibrated with three passes. Per parameter and condition: the RMS
+//! error against the injected b' errors (the real gyros' constant biases included, as the
+//! b-frame sees them), against methods.md 3.5's tolerances, and the fraction of runs inside 3
+//! reported sigma.
+//!
+//! Left out of the records because the b' model has no parameter they could be compared to:
+//! the lock-in law and the run-to-run scale-factor scatter (a scale factor that depends on
+//! each real gyro's input rate), the thermal scale-factor drift and the temperature trend of
+//! the bias (a bias that changes during the record).
+//!
+//! `#[ignore]`d (CI runs it in release): `SAGNAC_CAL_RUNS` sets the number of record pairs
+//! (default 24).
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::calibration_3step::{REVERSING_OUTER, TRUTH, calibrate, row, simulate};
+
+/// methods.md 3.5's Monte Carlo tolerances, by parameter and the domain it came from.
+fn tolerance(name: &str, domain: &str) -> f64 {
+    match (name, domain) {
+        ("dK_z", _) => 0.1,
+        ("eps_z" | "eps_x" | "eps_y", _) => 0.003,
+        ("dK_x" | "dK_y", _) => 0.2,
+        ("gamma_yx", "velocity") => 2.0,
+        (_, _) => 0.05,
+    }
+}
+
+/// The simulator's default constant biases of the real gyros (deg/h), as the b-frame sees
+/// them: `sum_i a_i b_i` with `a_i` the sensor axes (`C_b^a` is orthonormal).
+fn real_bias_in_b(b: [f64; 3]) -> [f64; 3] {
+    let t = (1.0 / 3f64.sqrt()).acos();
+    let mut out = [0.0; 3];
+    for (i, bi) in b.iter().enumerate() {
+        let az = (i as f64 * 120.0).to_radians();
+        let a = [t.sin() * az.cos(), t.sin() * az.sin(), t.cos()];
+        for j in 0..3 {
+            out[j] += a[j] * bi;
+        }
+    }
+    out
+}
+
+#[derive(Debug, Clone)]
+struct Condition {
+    seed: u64,
+    reversing: bool,
+    instability: bool,
+    pulse_arcsec: f64,
+    delay_s: f64,
+    arw: f64,
+    start_deg: f64,
+}
+
+impl Condition {
+    fn draw(k: u64) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(1000 + k);
+        Self {
+            seed: 1000 + k,
+            reversing: k.is_multiple_of(2),
+            instability: k % 4 >= 2,
+            pulse_arcsec: 0.5 + 1.5 * rng.random::<f64>(),
+            delay_s: 0.0005 + 0.0025 * rng.random::<f64>(),
+            arw: (0.0002f64.ln() + rng.random::<f64>() * 5f64.ln()).exp(),
+            start_deg: 360.0 * rng.random::<f64>(),
+        }
+    }
+
+    fn label(&self) -> String {
+        format!(
+            "outer {}, {}",
+            if self.reversing {
+                "reversing"
+            } else {
+                "one way"
+            },
+            if self.instability {
+                "bias instability 0.002 deg/h"
+            } else {
+                "no bias instability"
+            }
+        )
+    }
+
+    fn sets(&self, step: u64) -> Vec<String> {
+        let p = self.pulse_arcsec;
+        let mut s = vec![
+            format!("seed={}", self.seed * 2 + step),
+            format!("pulse_weight_arcsec=[{p},{p},{p}]"),
+            format!("delay_s={}", self.delay_s),
+            format!("arw_deg_rth=[{a},{a},{a}]", a = self.arw),
+            format!("inner_start_deg={}", self.start_deg),
+            "lock_in_deg_s=0".into(),
+            "sf_run_scatter_ppm=[0,0]".into(),
+            "sf_drift_ppm=0".into(),
+            "temperature_trend=false".into(),
+        ];
+        if !self.instability {
+            s.push("bias_instability_deg_h=[0,0,0]".into());
+        }
+        if step == 3 && self.reversing {
+            s.push(REVERSING_OUTER.into());
+        }
+        s
+    }
+}
+
+#[derive(Default)]
+struct Tally {
+    runs: usize,
+    sum_sq: f64,
+    inside3: usize,
+    worst_z: f64,
+}
+
+#[test]
+#[ignore = "dozens of calibration record pairs: run in release (`cargo test --release -- --ignored`)"]
+fn calibration_errors_are_inside_the_tolerances_and_covered_by_the_reported_std() {
+    let runs: u64 = std::env::var("SAGNAC_CAL_RUNS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(24);
+    let bias_b = real_bias_in_b([0.01, -0.02, 0.015]);
+    // (condition, parameter) -> tally
+    let mut tallies: BTreeMap<(String, &str), Tally> = BTreeMap::new();
+    let mut domains: BTreeMap<&str, String> = BTreeMap::new();
+    for k in 0..runs {
+        let c = Condition::draw(k);
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        let s1 = c.sets(1);
+        let s3 = c.sets(3);
+        let s1: Vec<&str> = s1.iter().map(String::as_str).collect();
+        let s3: Vec<&str> = s3.iter().map(String::as_str).collect();
+        simulate(d, "step1", "step1.parquet", &s1);
+        simulate(d, "step3", "step3.parquet", &s3);
+        let (summary, _) = calibrate(d, &[]);
+        let mut line = format!("run {k} ({c:?}):");
+        for (i, (name, truth)) in TRUTH.iter().enumerate() {
+            let truth = if i >= 8 {
+                truth + bias_b[i - 8]
+            } else {
+                *truth
+            };
+            let r = row(&summary, name);
+            let v = r["value"].as_f64().unwrap();
+            let std = r["std"].as_f64().unwrap();
+            let err = v - truth;
+            let z = err / std;
+            let _ = write!(line, " {name} {err:+.4}/{std:.4}");
+            domains
+                .entry(name)
+                .or_insert_with(|| r["domain"].as_str().unwrap().to_owned());
+            let t = tallies.entry((c.label(), name)).or_default();
+            t.runs += 1;
+            t.sum_sq += err * err;
+            t.inside3 += usize::from(z.abs() <= 3.0);
+            t.worst_z = t.worst_z.max(z.abs());
+        }
+        eprintln!("{line}");
+    }
+    let mut report = String::new();
+    let mut failures = Vec::new();
+    let mut condition = String::new();
+    for ((cond, name), t) in &tallies {
+        if *cond != condition {
+            let _ = write!(report, "\n{cond}:\n");
+            condition.clone_from(cond);
+        }
+        let rms = (t.sum_sq / t.runs as f64).sqrt();
+        let tol = tolerance(name, &domains[name]);
+        let cover = t.inside3 as f64 / t.runs as f64;
+        let _ = writeln!(
+            report,
+            "  {name:9} rms error {rms:.4} (tolerance {tol}), inside 3 sigma {:.0} % of {} runs, worst |z| {:.1}",
+            100.0 * cover,
+            t.runs,
+            t.worst_z
+        );
+        // The figure must be right or say it is not sure: its error inside the tolerance, or
+        // its std covering it.
+        let honest = rms <= tol || cover >= 0.9;
+        if !honest {
+            failures.push(format!(
+                "{cond}: {name} rms {rms:.4} > {tol} and covered in {:.0} %",
+                100.0 * cover
+            ));
+        }
+    }
+    eprintln!("{report}");
+    assert!(failures.is_empty(), "{failures:#?}");
+}
