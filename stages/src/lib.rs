@@ -54,6 +54,7 @@ pub fn register_all(registry: &mut Registry) -> Result<(), DuplicateStage> {
     registry.register(noise::allan_fit::factory())?;
     registry.register(report::compare::factory())?;
     registry.register(report::plot::factory())?;
+    registry.register(report::unpivot::factory())?;
     Ok(())
 }
 

@@ -134,6 +134,12 @@ fn noise_free_records_give_back_every_mode_difference_and_compensate_reads_the_r
         assert!(step == "step3" || step == "step3b", "{name}: {step}");
     }
     assert!(!stderr.contains("has not converged"), "{stderr}");
+    for step in ["1", "2", "3", "3b"] {
+        for ext in ["svg", "png"] {
+            let f = d.join("cal").join(format!("convergence_step{step}.{ext}"));
+            assert!(f.exists(), "{}", f.display());
+        }
+    }
 
     // The estimate is a calibration table as it is: the step-1 record compensated with it (from
     // Parquet and from summary.json) has nothing left for step 1 to find.

@@ -11,3 +11,4 @@ pub mod plot;
 mod plot_tests;
 pub mod png;
 pub mod render;
+pub mod unpivot;
