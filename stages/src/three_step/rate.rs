@@ -30,6 +30,7 @@ use super::motion::{
     INNER_TURN_DEG, LOCKED_DEG, OUTER_TURN_DEG, first_departure, turn_deg, unwrapped_angle,
 };
 use crate::columns::unit_in;
+use crate::estimation::rls::RANDOM_WALK_KEY;
 use crate::kernels::gap_fill::grid_map;
 use crate::kernels::rate_regressors::{
     RATE_PARAMETERS, RateParameter, rate_parameter, rate_regressors,
@@ -73,6 +74,10 @@ pub struct RateStepParams {
     pub latitude_deg: Option<f64>,
     #[serde(default = "default_block")]
     pub block_s: f64,
+    #[serde(default)]
+    pub angle: bool,
+    #[serde(default)]
+    pub arw_deg_rth: Option<f64>,
 }
 
 fn default_block() -> f64 {
@@ -176,6 +181,19 @@ pub fn factory(step: RateStep) -> TypedFactory<RateStepParams> {
                 "block length of the means; a whole number of samples",
             )
             .unit("s"),
+            ParamDoc::optional(
+                "angle",
+                "bool",
+                "false",
+                "the running sums of the residuals and regressors over the kept blocks instead (arcsec, arcsec per unit): the counters' quantisation does not accumulate, so in angle it is white, where a block mean keeps only its two ends; the gyros' angle random walk then walks (`arw_deg_rth`)",
+            ),
+            ParamDoc::optional(
+                "arw_deg_rth",
+                "float",
+                "none",
+                "with `angle`: the gyros' angle random walk N, written to the residual columns' field metadata `random_walk` (60 N arcsec/sqrt(s)) for `rls`'s std",
+            )
+            .unit("deg/sqrt(h)"),
         ],
         inputs: vec![PortDoc::new(
             "in",
@@ -241,6 +259,18 @@ pub fn factory(step: RateStep) -> TypedFactory<RateStepParams> {
             && !(l > -90.0 && l < 90.0)
         {
             errors.push(ParamError::new("latitude_deg", "must be in (-90, 90)"));
+        }
+        if p.arw_deg_rth.is_some_and(|n| !(n.is_finite() && n >= 0.0)) {
+            errors.push(ParamError::new(
+                "arw_deg_rth",
+                "must be a finite number >= 0",
+            ));
+        }
+        if p.arw_deg_rth.is_some() && !p.angle {
+            errors.push(ParamError::new(
+                "arw_deg_rth",
+                "is used with `angle = true` only: in rate the angle random walk is white noise, given by `rls`'s `noise`",
+            ));
         }
         if !(p.block_s.is_finite() && p.block_s > 0.0) {
             errors.push(ParamError::new("block_s", "must be positive"));
@@ -393,9 +423,16 @@ impl RateStepStage {
     }
 
     fn schema(&self, input: &Schema) -> SchemaRef {
+        let measured = if self.p.angle { "arcsec" } else { "deg/h" };
         let mut fields: Vec<Field> = vec![field("time", DataType::Float64, Some("s"))];
         for axis in axes(self.step) {
-            fields.push(field(axis, DataType::Float64, Some("deg/h")));
+            let f = field(axis, DataType::Float64, Some(measured));
+            let mut md = f.metadata().clone();
+            if let (true, Some(n)) = (self.p.angle, self.p.arw_deg_rth) {
+                // N deg/sqrt(h) = 3600 N arcsec / 60 sqrt(s).
+                md.insert(RANDOM_WALK_KEY.to_owned(), format!("{:e}", 60.0 * n));
+            }
+            fields.push(f.with_metadata(md));
         }
         for axis in axes(self.step) {
             for name in &self.names {
@@ -403,7 +440,7 @@ impl RateStepStage {
                 fields.push(field(
                     &format!("{axis}.{name}"),
                     DataType::Float64,
-                    Some(&format!("deg/h per {unit}")),
+                    Some(&format!("{measured} per {unit}")),
                 ));
             }
         }
@@ -545,17 +582,33 @@ impl Stage for RateStepStage {
             ));
         }
         let col = |v: Vec<f64>| -> ArrayRef { Arc::new(Float64Array::from(v)) };
+        // A block's mean rate in deg/h times its length in s is its angle in arcsec.
+        let block_s = layout.block as f64 / layout.fs;
+        let out = |values: Vec<f64>| -> ArrayRef {
+            if self.p.angle {
+                let mut sum = 0.0;
+                col(values
+                    .into_iter()
+                    .map(|v| {
+                        sum += v * block_s;
+                        sum
+                    })
+                    .collect())
+            } else {
+                col(values)
+            }
+        };
         let axes_used = axes(self.step).len();
         let mut arrays = vec![col(keep.iter().map(|&b| time[r.rows[b]]).collect())];
         for i in 0..axes_used {
-            arrays.push(col(keep
+            arrays.push(out(keep
                 .iter()
                 .map(|&b| r.residual[b][i] / DEG_PER_H)
                 .collect()));
         }
         for i in 0..axes_used {
             for j in 0..self.params.len() {
-                arrays.push(col(keep
+                arrays.push(out(keep
                     .iter()
                     .map(|&b| r.regressors[b][i][j] / DEG_PER_H)
                     .collect()));

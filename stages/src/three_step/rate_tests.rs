@@ -108,3 +108,41 @@ fn a_record_of_the_wrong_motion_is_refused() {
     let e = step(RateStep::Two, "parameters = [\"eps_q\"]", &step1).unwrap_err();
     assert!(e.contains("parameters[0] = `eps_q`"), "{e}");
 }
+
+#[test]
+fn the_running_sums_give_the_same_errors_and_walk_with_the_arw() {
+    // `angle = true`: the running sums of 0.1-s blocks (arcsec) fitted by least squares give
+    // back step 2's errors as the block means do, and the residual columns carry the ARW's
+    // walk for `rls` (60 N arcsec/sqrt(s)).
+    let p = with_errors(noise_free("step1", preset("step1").unwrap().duration_s));
+    let input = prepared(&p, true, &[]);
+    let (out, _) = step(
+        RateStep::Two,
+        "angle = true\nblock_s = 0.1\narw_deg_rth = 0.001",
+        &input,
+    )
+    .unwrap();
+    let field = out.schema().field_with_name("r_x").unwrap().clone();
+    assert_eq!(sagnac_engine::schema::unit_of(&field), Some("arcsec"));
+    assert_eq!(
+        field
+            .metadata()
+            .get(crate::estimation::rls::RANDOM_WALK_KEY)
+            .map(String::as_str),
+        Some("6e-2")
+    );
+    let names = default_parameters(RateStep::Two);
+    let x = least_squares(&out, axes(RateStep::Two), names);
+    for (n, x) in names.iter().zip(x) {
+        let want = if n.starts_with("c1") || n.starts_with("s1") {
+            0.0
+        } else {
+            truth(n)
+        };
+        let tolerance = if want == 0.0 { 1e-4 } else { 1e-3 * want.abs() };
+        assert!((x - want).abs() < tolerance, "{n}: {x} vs {want}");
+    }
+    // The walk belongs to the running sums only.
+    let e = step(RateStep::Two, "arw_deg_rth = 0.001", &input).unwrap_err();
+    assert!(e.contains("`angle = true` only"), "{e}");
+}
