@@ -454,6 +454,49 @@ impl RateStepStage {
     }
 }
 
+impl RateStepStage {
+    /// With the outer rate of one sign only, a first harmonic of the inner angle on an axis,
+    /// `A cos(theta)`, has the shape of that axis's outer-rate terms (`dK_x beta_dot cos theta`
+    /// on x): the two are told apart only by how the outer rate changes. Say so when both are
+    /// estimated, since their std alone then shows it.
+    fn check_outer_reversal(&self, beta: &[f64], ctx: &ExecCtx) {
+        let harmonics = self
+            .names
+            .iter()
+            .any(|n| n.starts_with("c1_") || n.starts_with("s1_"));
+        let outer_terms: Vec<&str> = self
+            .names
+            .iter()
+            .map(String::as_str)
+            .filter(|n| ["dK_x", "dK_y", "gamma_yx", "gamma_zx", "gamma_zy"].contains(n))
+            .collect();
+        if !harmonics || outer_terms.is_empty() {
+            return;
+        }
+        let locked = LOCKED_DEG.to_radians();
+        let (lo, hi) = beta
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| {
+                (a.min(x), b.max(x))
+            });
+        let first = beta[0];
+        let last = beta[beta.len() - 1];
+        // One way: the angle never comes back from its extreme by more than the locked
+        // threshold.
+        let reverses = if last >= first {
+            hi - last > locked || first - lo > locked
+        } else {
+            last - lo > locked || hi - first > locked
+        };
+        if !reverses {
+            ctx.warn(format!(
+                "the outer axis turns one way only: a first harmonic of the inner angle (the c1_/s1_ states) has the shape of {} times the outer rate, so they come out with the harmonics' std (A / beta_dot); a step-3 record whose outer axis reverses separates them",
+                outer_terms.join(", ")
+            ));
+        }
+    }
+}
+
 impl Stage for RateStepStage {
     fn plan(&self, inputs: &[SchemaRef]) -> Result<StagePlan, PlanError> {
         let layout = self.layout(&inputs[0])?;
@@ -519,6 +562,9 @@ impl Stage for RateStepStage {
                 )));
             }
             _ => {}
+        }
+        if self.step == RateStep::ThreeB {
+            self.check_outer_reversal(&beta, ctx);
         }
         let map = grid_map(&time, layout.fs);
         if !map.gaps.is_empty() {

@@ -146,3 +146,32 @@ fn the_running_sums_give_the_same_errors_and_walk_with_the_arw() {
     let e = step(RateStep::Two, "arw_deg_rth = 0.001", &input).unwrap_err();
     assert!(e.contains("`angle = true` only"), "{e}");
 }
+
+#[test]
+fn harmonic_states_with_a_one_way_outer_axis_are_a_warning() {
+    use crate::kernels::simulate::trajectory::Segment;
+    let params = "parameters = [\"dK_x\", \"inner_offset\", \"eps_x\", \"c1_x\", \"s1_x\"]";
+    let one_way = prepared(&noise_free("step3", 60.0), true, &[]);
+    let (_, w) = step(RateStep::ThreeB, params, &one_way).unwrap();
+    assert!(
+        w.iter()
+            .any(|w| w.contains("turns one way only") && w.contains("dK_x")),
+        "{w:?}"
+    );
+    // Without harmonic states there is nothing to confuse.
+    let (_, w) = step(RateStep::ThreeB, "", &one_way).unwrap();
+    assert!(!w.iter().any(|w| w.contains("one way")), "{w:?}");
+    let mut p = noise_free("step3", 60.0);
+    p.outer_schedule = vec![
+        Segment {
+            rate_deg_s: 6.0,
+            duration_s: 25.0,
+        },
+        Segment {
+            rate_deg_s: -6.0,
+            duration_s: 25.0,
+        },
+    ];
+    let (_, w) = step(RateStep::ThreeB, params, &prepared(&p, true, &[])).unwrap();
+    assert!(!w.iter().any(|w| w.contains("one way")), "{w:?}");
+}
