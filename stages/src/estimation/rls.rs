@@ -125,6 +125,47 @@ pub struct MeasurementParams {
     /// `integrated_random_walk`, else none.
     #[serde(default)]
     pub integrated_random_walk: Option<f64>,
+    /// Std of a white error whose successive differences the column carries (a counter's
+    /// quantisation in a rate from angle increments), column unit; the rows are then whitened
+    /// exactly (generalised least squares), adjacent used rows being correlated by `-d^2`.
+    #[serde(default)]
+    pub differenced_noise: Option<f64>,
+}
+
+/// The exact whitening of noise `w_k + q_k - q_{k-1}` (`w` white with variance `g0 - 2 d2`,
+/// `q` white with variance `d2`): the LDL^T recursion of its tridiagonal covariance
+/// (`gamma0 = g0`, `gamma1 = -d2`). Each used row is filtered as `x~_k = x_k - l_k x~_{k-1}`
+/// (measurement and regressors alike) and has variance `d_k`; a run of adjacent rows restarts
+/// after a gap, where the differences no longer share an error.
+#[derive(Debug, Clone, Copy)]
+struct Differenced {
+    g0: f64,
+    g1: f64,
+    /// `d_{k-1}` of the run so far, `None` at a run's start.
+    last: Option<f64>,
+}
+
+impl Differenced {
+    fn new(white: f64, d: f64) -> Self {
+        Self {
+            g0: white * white + 2.0 * d * d,
+            g1: -d * d,
+            last: None,
+        }
+    }
+
+    /// `(l_k, d_k)` of the next row of the run.
+    fn step(&mut self) -> (f64, f64) {
+        let (l, dk) = match self.last {
+            None => (0.0, self.g0),
+            Some(prev) => {
+                let l = self.g1 / prev;
+                (l, self.g0 - l * self.g1)
+            }
+        };
+        self.last = Some(dk);
+        (l, dk)
+    }
 }
 
 /// Field metadata keys a stage that makes a measurement column uses to say how its noise
@@ -168,7 +209,7 @@ pub fn factory() -> TypedFactory<RlsParams> {
         summary: "Recursive least squares (methods.md 3.0, paper Eq. 12) of named states from measurement columns and their regressor columns: one update per used row with the row's measurements z, regressors H (one column per measurement and state) and the given noise; prior x0 = initial, P0 = diag(prior^2); forgetting factor lambda (an effective window of 1/(1-lambda) rows); Joseph-form covariance update. Non-finite values in a used row are an error (leave such rows out with `where`); a state the data leave with less than 1 % of its prior variance removed is reported as not observable.".into(),
         params: vec![
             ParamDoc::required("states", "[{ name, unit, prior, initial }]", "the unknowns: `name`, `unit` (text for the outputs, default \"\"), `prior` (prior std in that unit, > 0; a generous bound, not a huge number: the covariance form loses digits to a prior far wider than the data, 7e-11 of relative precision at 1.4e5 times the final std and 1e-7 at 5e6 in the kernel's test), `initial` (prior mean, default 0)"),
-            ParamDoc::required("measurements", "[{ column, noise, regressors, random_walk, integrated_random_walk }]", "the measured columns (Float64): `column`, `noise` (std in the column's unit, > 0), `regressors` (one Float64 column per state, in the order of `states`; default `\"<column>.<state>\"`, e.g. `v_e.dK_z`), `random_walk` (column unit per sqrt(s)) and `integrated_random_walk` (per s^(3/2)): noise that walks, as a navigation's velocity errors integrate the gyros' angle random walk; default the column's field metadata of those names (the step stages set it), else none"),
+            ParamDoc::required("measurements", "[{ column, noise, regressors, random_walk, integrated_random_walk }]", "the measured columns (Float64): `column`, `noise` (std in the column's unit, > 0), `regressors` (one Float64 column per state, in the order of `states`; default `\"<column>.<state>\"`, e.g. `v_e.dK_z`), `random_walk` (column unit per sqrt(s)) and `integrated_random_walk` (per s^(3/2)): noise that walks, as a navigation's velocity errors integrate the gyros' angle random walk; default the column's field metadata of those names (the step stages set it), else none; `differenced_noise` (column unit): the std of a white error whose successive differences the column also carries (a counter's quantisation in a rate from angle increments), on top of the white `noise`: adjacent rows are then whitened exactly (generalised least squares)"),
             ParamDoc::optional("forgetting", "float", "1", "forgetting factor lambda in (0, 1]; 1 = ordinary least squares over all used rows"),
             ParamDoc::optional("time", "string", "\"time\"", "the time column (Float64), copied to the history and residuals"),
             ParamDoc::optional("decimate", "integer", "1", "use rows 0, k, 2k, ... (by row index)"),
@@ -511,12 +552,40 @@ impl Stage for RlsStage {
             })
             .collect();
         let walking = walks.iter().any(|&(a, b)| a > 0.0 || b > 0.0);
+        if walking
+            && p.measurements
+                .iter()
+                .any(|mp| mp.differenced_noise.is_some())
+        {
+            return Err(StageError::data(
+                "a measurement noise cannot both walk and be differenced here: give `random_walk`/`integrated_random_walk` or `differenced_noise`, not both",
+            ));
+        }
         // Per measurement, per used row, H^T R^-1 (n values): the score's weights.
         let mut scores: Vec<Vec<f64>> = vec![Vec::new(); if walking { m } else { 0 }];
         let mut rls = Rls::new(&initial, &prior, p.forgetting)
             .map_err(|e| StageError::Internal(e.to_string()))?;
         let mut scratch = RlsScratch::new(n, m);
         let (mut h, mut z) = (vec![0.0; m * n], vec![0.0; m]);
+        // Differenced noise: the rows whitened on the fly (see `Differenced`).
+        let mut whiten: Vec<Option<Differenced>> = p
+            .measurements
+            .iter()
+            .map(|mp| mp.differenced_noise.map(|d| Differenced::new(mp.noise, d)))
+            .collect();
+        if whiten.iter().all(Option::is_none) {
+            whiten.clear();
+        }
+        let (mut z_prev, mut h_prev, mut r_row) = (vec![0.0; m], vec![0.0; m * n], r.clone());
+        let (mut last_used, mut last_t): (Option<usize>, f64) = (None, f64::NAN);
+        // The rows' nominal step, to tell adjacent rows from a gap (only when whitening).
+        let step_t = if whiten.is_empty() {
+            0.0
+        } else {
+            let mut d: Vec<f64> = time.windows(2).map(|w| w[1] - w[0]).collect();
+            d.sort_by(f64::total_cmp);
+            d.get(d.len() / 2).copied().unwrap_or(0.0) * p.decimate as f64
+        };
 
         let rows = input.num_rows();
         let mut hist_time = Vec::new();
@@ -544,7 +613,29 @@ impl Stage for RlsStage {
                     return Err(not_finite(h_names[i], k, h[i], t));
                 }
             }
-            rls.update(&h, &z, &r, &mut scratch)
+            if !whiten.is_empty() {
+                // A row that does not follow the last used one by one step starts a new run.
+                let adjacent =
+                    last_used.is_some_and(|j| k - j == p.decimate && t - last_t < 1.5 * step_t);
+                for (a, w) in whiten.iter_mut().enumerate() {
+                    let Some(w) = w else { continue };
+                    if !adjacent {
+                        w.last = None;
+                    }
+                    let (l, dk) = w.step();
+                    z[a] -= l * z_prev[a];
+                    for j in 0..n {
+                        h[a * n + j] -= l * h_prev[a * n + j];
+                    }
+                    r_row[a] = dk;
+                }
+                z_prev.copy_from_slice(&z);
+                h_prev.copy_from_slice(&h);
+            }
+            last_used = Some(k);
+            last_t = t;
+            let r_now = if whiten.is_empty() { &r } else { &r_row };
+            rls.update(&h, &z, r_now, &mut scratch)
                 .map_err(|e| StageError::data(format!("row {k} (t = {t}): {e}")))?;
             for (a, g) in scores.iter_mut().enumerate() {
                 g.extend(h[a * n..(a + 1) * n].iter().map(|x| x / r[a]));

@@ -658,3 +658,101 @@ fn a_walking_noise_model_covers_a_slow_state_that_a_white_one_does_not() {
         b[0].f64_values("std").unwrap()
     );
 }
+
+#[test]
+fn differenced_noise_is_whitened_into_generalised_least_squares() {
+    // z = a cos(w t) + b + white (0.05) + q_k - q_{k-1} (q of std 0.3): the estimate equals
+    // batch GLS with the tridiagonal covariance written out, and over 300 seeds `a` is inside
+    // 2 std in about 95 % of them (plain RLS, its std scaled by the innovations, errs wide).
+    let rows = 300;
+    let (white, d) = (0.05, 0.3);
+    let build = |seed: u64| {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut normal = || -> f64 { StandardNormal.sample(&mut rng) };
+        let mut q_prev = d * normal();
+        let (mut t, mut z, mut ha, mut hb) = (vec![], vec![], vec![], vec![]);
+        for k in 0..rows {
+            let tk = f64::from(u32::try_from(k).unwrap());
+            let q = d * normal();
+            let (ra, rb) = ((1.1 * tk).cos(), 1.0);
+            t.push(tk);
+            z.push(0.7 * ra - 0.2 * rb + white * normal() + q - q_prev);
+            q_prev = q;
+            ha.push(ra);
+            hb.push(rb);
+        }
+        (t, z, ha, hb)
+    };
+    let table = |(t, z, ha, hb): &(Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>)| {
+        let schema: SchemaRef = Arc::new(Schema::new(vec![
+            Field::new("time", DataType::Float64, false),
+            Field::new("z", DataType::Float64, false),
+            Field::new("z.a", DataType::Float64, false),
+            Field::new("z.b", DataType::Float64, false),
+        ]));
+        let cols: Vec<ArrayRef> = [t, z, ha, hb]
+            .into_iter()
+            .map(|v| Arc::new(Float64Array::from(v.clone())) as ArrayRef)
+            .collect();
+        Table::from_columns(schema, &cols, 1024).unwrap()
+    };
+    let states = "states = [{ name = \"a\", prior = 1e3 }, { name = \"b\", prior = 1e3 }]\n";
+    let gls = format!(
+        "{states}measurements = [{{ column = \"z\", noise = {white}, differenced_noise = {d} }}]"
+    );
+    let plain = format!("{states}measurements = [{{ column = \"z\", noise = {white} }}]");
+    // Against batch GLS.
+    let data = build(3);
+    let (out, _) = run_stage(&factory(), &gls, &[table(&data)]).unwrap();
+    let got = out[0].f64_values("value").unwrap();
+    let mut cov = DMatrix::<f64>::zeros(rows, rows);
+    for k in 0..rows {
+        cov[(k, k)] = white * white + 2.0 * d * d;
+        if k > 0 {
+            cov[(k, k - 1)] = -d * d;
+            cov[(k - 1, k)] = -d * d;
+        }
+    }
+    let h = DMatrix::from_fn(rows, 2, |k, j| if j == 0 { data.2[k] } else { data.3[k] });
+    let zv = DVector::from_vec(data.1.clone());
+    let ci = cov.try_inverse().unwrap();
+    let prior_info = DMatrix::<f64>::identity(2, 2) * 1e-6;
+    let info = h.transpose() * &ci * &h + prior_info;
+    let x = info.clone().try_inverse().unwrap() * (h.transpose() * &ci * zv);
+    for j in 0..2 {
+        assert!(
+            (got[j] - x[j]).abs() < 1e-9 * x[j].abs().max(1.0),
+            "{j}: {} vs {}",
+            got[j],
+            x[j]
+        );
+    }
+    let std_model = out[0].f64_values("std_model").unwrap();
+    let want_std = info.try_inverse().unwrap()[(0, 0)].sqrt();
+    assert!(
+        (std_model[0] / want_std - 1.0).abs() < 1e-9,
+        "{} vs {want_std}",
+        std_model[0]
+    );
+    // Coverage.
+    let (mut with, mut without) = (0u32, 0u32);
+    let seeds = 300u32;
+    for seed in 0..seeds {
+        let t = table(&build(100 + u64::from(seed)));
+        for (params, count) in [(&gls, &mut with), (&plain, &mut without)] {
+            let (out, _) = run_stage(&factory(), params, std::slice::from_ref(&t)).unwrap();
+            let v = out[0].f64_values("value").unwrap()[0];
+            let s = out[0].f64_values("std").unwrap()[0];
+            *count += u32::from((v - 0.7).abs() <= 2.0 * s);
+        }
+    }
+    let f = f64::from(with) / f64::from(seeds);
+    eprintln!(
+        "inside 2 std: {f:.3} whitened, {:.3} white only",
+        f64::from(without) / f64::from(seeds)
+    );
+    assert!(
+        (f - 0.95).abs() < 3.0 * (0.95 * 0.05 / f64::from(seeds)).sqrt(),
+        "{f}"
+    );
+}
