@@ -29,6 +29,7 @@ use serde::Deserialize;
 use super::motion::{
     INNER_TURN_DEG, LOCKED_DEG, OUTER_TURN_DEG, first_departure, turn_deg, unwrapped_angle,
 };
+use super::parameter_list;
 use crate::columns::unit_in;
 use crate::estimation::rls::RANDOM_WALK_KEY;
 use crate::kernels::gap_fill::grid_map;
@@ -211,33 +212,13 @@ pub fn factory(step: RateStep) -> TypedFactory<RateStepParams> {
     };
     TypedFactory::new(doc, move |p: RateStepParams, _ctx: &CreateCtx| {
         let mut errors = Vec::new();
-        let list: Vec<String> = p
-            .parameters
-            .clone()
-            .unwrap_or_else(|| defaults.iter().map(|s| (*s).to_owned()).collect());
-        let mut params = Vec::new();
-        for (i, name) in list.iter().enumerate() {
-            match rate_parameter(name) {
-                Some((q, _)) if params.contains(&q) => errors.push(ParamError::new(
-                    "parameters",
-                    format!("`{name}` is listed twice"),
-                )),
-                Some((q, _)) => params.push(q),
-                None => errors.push(ParamError::new(
-                    "parameters",
-                    format!(
-                        "parameters[{i}] = `{name}` is not one of {}",
-                        names.join(", ")
-                    ),
-                )),
-            }
-        }
-        if list.is_empty() {
-            errors.push(ParamError::new(
-                "parameters",
-                "needs at least one parameter",
-            ));
-        }
+        let (list, params) = parameter_list::parse(
+            p.parameters.as_deref(),
+            defaults,
+            &names,
+            |n| rate_parameter(n).map(|(q, _)| q),
+            &mut errors,
+        );
         if p.columns.len() != 3 {
             errors.push(ParamError::new(
                 "columns",

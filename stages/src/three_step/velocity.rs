@@ -27,6 +27,7 @@ use sagnac_engine::{
 use serde::Deserialize;
 
 use super::motion::{INNER_TURN_DEG, OUTER_TURN_DEG, first_departure, turn_deg, unwrapped_angle};
+use super::parameter_list;
 use crate::estimation::rls::{INTEGRATED_RANDOM_WALK_KEY, RANDOM_WALK_KEY};
 use crate::kernels::sensitivity::{Parameter, Setting, parameter, propagate};
 use crate::kernels::simulate::geometry::earth_rate_enu;
@@ -214,35 +215,13 @@ pub fn factory(step: Step) -> TypedFactory<VelocityStepParams> {
     };
     TypedFactory::new(doc, move |p: VelocityStepParams, _ctx: &CreateCtx| {
         let mut errors = Vec::new();
-        let list: Vec<String> = p.parameters.clone().unwrap_or_else(|| {
-            default_parameters(step)
-                .iter()
-                .map(|s| (*s).to_owned())
-                .collect()
-        });
-        let mut params = Vec::new();
-        for (i, name) in list.iter().enumerate() {
-            match parameter(name) {
-                Some((par, _)) if params.contains(&par) => errors.push(ParamError::new(
-                    "parameters",
-                    format!("`{name}` is listed twice"),
-                )),
-                Some((par, _)) => params.push(par),
-                None => errors.push(ParamError::new(
-                    "parameters",
-                    format!(
-                        "parameters[{i}] = `{name}` is not one of {}",
-                        names.join(", ")
-                    ),
-                )),
-            }
-        }
-        if list.is_empty() {
-            errors.push(ParamError::new(
-                "parameters",
-                "needs at least one parameter",
-            ));
-        }
+        let (list, params) = parameter_list::parse(
+            p.parameters.as_deref(),
+            default_parameters(step),
+            &names,
+            |n| parameter(n).map(|(q, _)| q),
+            &mut errors,
+        );
         if p.columns.len() != 3 || p.acc_columns.len() != 3 {
             errors.push(ParamError::new(
                 "columns",
