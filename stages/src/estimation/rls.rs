@@ -42,10 +42,11 @@ use serde::Deserialize;
 
 use crate::kernels::random_walk_score::{ScoreScratch, Walk, add_score_covariance};
 use crate::kernels::rls::{Rls, RlsScratch};
+use crate::kernels::spectrum::median;
 
 /// Below this information a state counts as not observable (the data removed less than 1 %
 /// of its prior variance).
-const OBSERVABLE_INFORMATION: f64 = 0.01;
+pub const OBSERVABLE_INFORMATION: f64 = 0.01;
 
 /// The innovations' statistics are taken after this fraction of the updates: the first ones
 /// carry the prior's large predicted variance and say little about the noise.
@@ -578,14 +579,15 @@ impl Stage for RlsStage {
         }
         let (mut z_prev, mut h_prev, mut r_row) = (vec![0.0; m], vec![0.0; m * n], r.clone());
         let (mut last_used, mut last_t): (Option<usize>, f64) = (None, f64::NAN);
-        // The rows' nominal step, to tell adjacent rows from a gap (only when whitening).
-        let step_t = if whiten.is_empty() {
+        // The input's nominal row step: the whitening tells adjacent used rows from a gap by
+        // it, and the walks start one step before the first row.
+        let row_step = if whiten.is_empty() && !walking {
             0.0
         } else {
             let mut d: Vec<f64> = time.windows(2).map(|w| w[1] - w[0]).collect();
-            d.sort_by(f64::total_cmp);
-            d.get(d.len() / 2).copied().unwrap_or(0.0) * p.decimate as f64
+            if d.is_empty() { 0.0 } else { median(&mut d) }
         };
+        let step_t = row_step * p.decimate as f64;
 
         let rows = input.num_rows();
         let mut hist_time = Vec::new();
@@ -703,14 +705,7 @@ impl Stage for RlsStage {
         let std_walk: Option<Vec<f64>> = (walking && p.forgetting == 1.0).then(|| {
             let mut cov_s = vec![0.0; n * n];
             let mut sc = ScoreScratch::new(n);
-            let step = if hist_time.len() > 1 {
-                hist_time[1] - hist_time[0]
-            } else {
-                0.0
-            };
-            let t0 = time
-                .first()
-                .map_or(hist_time[0], |t| t - step / p.decimate as f64);
+            let t0 = time.first().map_or(hist_time[0], |t| t - row_step);
             for (g, &(rw, irw)) in scores.iter().zip(&walks) {
                 let walk = Walk {
                     random_walk: rw,

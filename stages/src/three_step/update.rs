@@ -27,6 +27,9 @@ use sagnac_engine::{
 };
 use serde::Deserialize;
 
+// Below `rls`'s threshold of information a step does not observe a parameter, so its warning
+// and this table agree.
+use crate::estimation::rls::OBSERVABLE_INFORMATION;
 use crate::io::common::is_unset;
 use crate::turntable::calibration::{
     Calibration, PARAMETERS, canonical_unit, convert, table_schema_errors,
@@ -35,9 +38,6 @@ use crate::turntable::compensate::Source;
 
 /// Step estimates one stage combines at most.
 const MAX_STEPS: usize = 8;
-/// Below this information (`1 - (std / prior)^2`, `rls`'s column) a step does not observe a
-/// parameter: `rls`'s own threshold, so its warning and this table agree.
-pub const OBSERVABLE_INFORMATION: f64 = 0.01;
 
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
