@@ -31,20 +31,20 @@ const NOISE_FREE: &[&str] = &[
     "encoder_resolution_deg=0",
 ];
 
-/// The paper's mode differences and misalignment changes (methods.md 9), the presets' b' errors.
-pub const TRUTH: [(&str, f64); 11] = [
-    ("dK_x", 9.0),
-    ("dK_y", 7.0),
-    ("dK_z", 3.5),
-    ("gamma_xz", 3.0),
-    ("gamma_yx", -2.0),
-    ("gamma_yz", 4.0),
-    ("gamma_zx", -3.0),
-    ("gamma_zy", 2.0),
-    ("eps_x", 0.017),
-    ("eps_y", 0.011),
-    ("eps_z", 0.020),
-];
+/// The b' errors the turntable presets simulate (methods.md 9: the paper's mode differences and
+/// misalignment changes), in the order of the calibration's parameters.
+pub fn truth() -> Vec<(&'static str, f64)> {
+    let p = sagnac_stages::kernels::simulate::preset("step1").expect("preset");
+    let values = p
+        .sf_error_ppm
+        .iter()
+        .chain(&p.misalignment_arcsec)
+        .chain(&p.bprime_bias_deg_h);
+    sagnac_stages::turntable::calibration::PARAMETERS
+        .into_iter()
+        .zip(values.copied())
+        .collect()
+}
 
 /// Simulates `preset` into `dir/name` with `sets`.
 pub fn simulate(dir: &std::path::Path, preset: &str, name: &str, sets: &[&str]) {
@@ -106,7 +106,7 @@ fn noise_free_records_give_back_every_mode_difference_and_compensate_reads_the_r
     let (summary, stderr) = calibrate(d, &[]);
     let rows = summary["results"]["estimate"].as_array().unwrap();
     assert_eq!(rows.len(), 11);
-    for (name, truth) in TRUTH {
+    for (name, truth) in truth() {
         let r = row(&summary, name);
         let v = r["value"].as_f64().unwrap();
         eprintln!(

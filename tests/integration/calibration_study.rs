@@ -20,7 +20,9 @@ use std::fmt::Write as _;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::calibration_3step::{REVERSING_OUTER, TRUTH, calibrate, row, simulate};
+use sagnac_stages::turntable::compensate::c_b_a;
+
+use super::calibration_3step::{REVERSING_OUTER, calibrate, row, simulate, truth};
 
 /// methods.md 3.5's Monte Carlo tolerances, by parameter and the domain it came from.
 fn tolerance(name: &str, domain: &str) -> f64 {
@@ -33,19 +35,14 @@ fn tolerance(name: &str, domain: &str) -> f64 {
     }
 }
 
-/// The simulator's default constant biases of the real gyros (deg/h), as the b-frame sees
-/// them: `sum_i a_i b_i` with `a_i` the sensor axes (`C_b^a` is orthonormal).
+/// The constant biases of the real gyros (deg/h) as the b-frame sees them: `C_a^b b`, the
+/// transpose of the recording format's nominal `C_b^a` (orthonormal).
 fn real_bias_in_b(b: [f64; 3]) -> [f64; 3] {
-    let t = (1.0 / 3f64.sqrt()).acos();
-    let mut out = [0.0; 3];
-    for (i, bi) in b.iter().enumerate() {
-        let az = (i as f64 * 120.0).to_radians();
-        let a = [t.sin() * az.cos(), t.sin() * az.sin(), t.cos()];
-        for j in 0..3 {
-            out[j] += a[j] * bi;
-        }
-    }
-    out
+    let c = c_b_a(
+        (1.0 / 3f64.sqrt()).acos().to_degrees(),
+        &[0.0, 120.0, 240.0],
+    );
+    std::array::from_fn(|j| (0..3).map(|i| c[i][j] * b[i]).sum())
 }
 
 #[derive(Debug, Clone)]
@@ -127,7 +124,10 @@ fn calibration_errors_are_inside_the_tolerances_and_covered_by_the_reported_std(
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(24);
-    let bias_b = real_bias_in_b([0.01, -0.02, 0.015]);
+    // The real gyros' constant biases of the records (the presets' default).
+    let preset = sagnac_stages::kernels::simulate::preset("step1").expect("preset");
+    let bias_b = real_bias_in_b(preset.bias_deg_h);
+    let truth = truth();
     // (condition, parameter) -> tally
     let mut tallies: BTreeMap<(String, &str), Tally> = BTreeMap::new();
     let mut domains: BTreeMap<&str, String> = BTreeMap::new();
@@ -143,12 +143,8 @@ fn calibration_errors_are_inside_the_tolerances_and_covered_by_the_reported_std(
         simulate(d, "step3", "step3.parquet", &s3);
         let (summary, _) = calibrate(d, &[]);
         let mut line = format!("run {k} ({c:?}):");
-        for (i, (name, truth)) in TRUTH.iter().enumerate() {
-            let truth = if i >= 8 {
-                truth + bias_b[i - 8]
-            } else {
-                *truth
-            };
+        for (i, &(name, truth)) in truth.iter().enumerate() {
+            let truth = if i >= 8 { truth + bias_b[i - 8] } else { truth };
             let r = row(&summary, name);
             let v = r["value"].as_f64().unwrap();
             let std = r["std"].as_f64().unwrap();

@@ -152,19 +152,7 @@ fn the_regressors_predict_the_nonlinear_navigation_of_a_record_with_the_papers_e
     // methods.md 3.5.1: a noise-free simulated record with the paper's mode differences as b'
     // errors, navigated in static mode from the true attitude, against H x from the same
     // increments: |v - H x| < 1e-4 m/s over each step, on the rotating Earth.
-    let errors: [(&str, f64); 11] = [
-        ("dK_x", 9.0),
-        ("dK_y", 7.0),
-        ("dK_z", 3.5),
-        ("gamma_xz", 3.0),
-        ("gamma_yx", -2.0),
-        ("gamma_yz", 4.0),
-        ("gamma_zx", -3.0),
-        ("gamma_zy", 2.0),
-        ("eps_x", 0.017),
-        ("eps_y", 0.011),
-        ("eps_z", 0.020),
-    ];
+    let errors = crate::three_step::test_support::ERRORS;
     // What is left is of second order in the errors (attitude errors of 1e-4 rad acting on
     // each other through gravity): halving every error divides it by 4.
     for name in ["step1", "step3"] {

@@ -2,6 +2,7 @@
 //! error-model stages that turn a step's record into measurements and regressors for `rls`.
 
 pub mod motion;
+pub mod parameter_list;
 pub mod rate;
 pub mod update;
 pub mod velocity;
@@ -9,7 +10,7 @@ pub mod velocity;
 #[cfg(test)]
 mod rate_tests;
 #[cfg(test)]
-mod test_support;
+pub(crate) mod test_support;
 #[cfg(test)]
 mod update_tests;
 #[cfg(test)]

@@ -23,10 +23,12 @@ pub const ERRORS: [(&str, f64); 11] = [
     ("eps_z", 0.020),
 ];
 
+/// `p` with [`ERRORS`] as its b' errors (they are in the simulator's order: dK, gamma, eps).
 pub fn with_errors(mut p: SimParams) -> SimParams {
-    p.sf_error_ppm = [9.0, 7.0, 3.5];
-    p.misalignment_arcsec = [3.0, -2.0, 4.0, -3.0, 2.0];
-    p.bprime_bias_deg_h = [0.017, 0.011, 0.020];
+    let e = |i: usize| ERRORS[i].1;
+    p.sf_error_ppm = [e(0), e(1), e(2)];
+    p.misalignment_arcsec = [e(3), e(4), e(5), e(6), e(7)];
+    p.bprime_bias_deg_h = [e(8), e(9), e(10)];
     p
 }
 
