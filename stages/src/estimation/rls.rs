@@ -113,8 +113,10 @@ pub struct StateParams {
 #[serde(deny_unknown_fields)]
 pub struct MeasurementParams {
     pub column: String,
-    /// Noise std, in the column's unit.
-    pub noise: f64,
+    /// Noise std, in the column's unit; default: the column's field metadata `noise` (the
+    /// stage that made the column knows its noise), else an error.
+    #[serde(default)]
+    pub noise: Option<f64>,
     /// One column per state; default `"{column}.{state}"`.
     #[serde(default)]
     pub regressors: Option<Vec<String>>,
@@ -129,6 +131,7 @@ pub struct MeasurementParams {
     /// Std of a white error whose successive differences the column carries (a counter's
     /// quantisation in a rate from angle increments), column unit; the rows are then whitened
     /// exactly (generalised least squares), adjacent used rows being correlated by `-d^2`.
+    /// Default: the field metadata `differenced_noise`, else none.
     #[serde(default)]
     pub differenced_noise: Option<f64>,
 }
@@ -173,6 +176,30 @@ impl Differenced {
 /// walks (see [`MeasurementParams::random_walk`]).
 pub const RANDOM_WALK_KEY: &str = "random_walk";
 pub const INTEGRATED_RANDOM_WALK_KEY: &str = "integrated_random_walk";
+/// Field metadata keys for a measurement column's white noise std and its differenced white
+/// error (see [`MeasurementParams::noise`] and [`MeasurementParams::differenced_noise`]).
+pub const NOISE_KEY: &str = "noise";
+pub const DIFFERENCED_NOISE_KEY: &str = "differenced_noise";
+
+/// A number a column's field metadata holds under `key`.
+fn field_number(schema: &Schema, column: &str, key: &str) -> Option<f64> {
+    schema
+        .field_with_name(column)
+        .ok()
+        .and_then(|f| f.metadata().get(key))
+        .and_then(|v| v.parse::<f64>().ok())
+}
+
+/// A measurement's white noise std and differenced-error std: its params, else the column's
+/// field metadata.
+fn resolved_noise(schema: &Schema, m: &MeasurementParams) -> (Option<f64>, Option<f64>) {
+    (
+        m.noise
+            .or_else(|| field_number(schema, &m.column, NOISE_KEY)),
+        m.differenced_noise
+            .or_else(|| field_number(schema, &m.column, DIFFERENCED_NOISE_KEY)),
+    )
+}
 
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -210,7 +237,7 @@ pub fn factory() -> TypedFactory<RlsParams> {
         summary: "Recursive least squares (methods.md 3.0, paper Eq. 12) of named states from measurement columns and their regressor columns: one update per used row with the row's measurements z, regressors H (one column per measurement and state) and the given noise; prior x0 = initial, P0 = diag(prior^2); forgetting factor lambda (an effective window of 1/(1-lambda) rows); Joseph-form covariance update. Non-finite values in a used row are an error (leave such rows out with `where`); a state the data leave with less than 1 % of its prior variance removed is reported as not observable.".into(),
         params: vec![
             ParamDoc::required("states", "[{ name, unit, prior, initial }]", "the unknowns: `name`, `unit` (text for the outputs, default \"\"), `prior` (prior std in that unit, > 0; a generous bound, not a huge number: the covariance form loses digits to a prior far wider than the data, 7e-11 of relative precision at 1.4e5 times the final std and 1e-7 at 5e6 in the kernel's test), `initial` (prior mean, default 0)"),
-            ParamDoc::required("measurements", "[{ column, noise, regressors, random_walk, integrated_random_walk }]", "the measured columns (Float64): `column`, `noise` (std in the column's unit, > 0), `regressors` (one Float64 column per state, in the order of `states`; default `\"<column>.<state>\"`, e.g. `v_e.dK_z`), `random_walk` (column unit per sqrt(s)) and `integrated_random_walk` (per s^(3/2)): noise that walks, as a navigation's velocity errors integrate the gyros' angle random walk; default the column's field metadata of those names (the step stages set it), else none; `differenced_noise` (column unit): the std of a white error whose successive differences the column also carries (a counter's quantisation in a rate from angle increments), on top of the white `noise`: adjacent rows are then whitened exactly (generalised least squares)"),
+            ParamDoc::required("measurements", "[{ column, noise, regressors, random_walk, integrated_random_walk, differenced_noise }]", "the measured columns (Float64): `column`, `noise` (std in the column's unit, > 0; default the column's field metadata `noise`, which the rate step stages write from the ARW they are given), `regressors` (one Float64 column per state, in the order of `states`; default `\"<column>.<state>\"`, e.g. `v_e.dK_z`), `random_walk` (column unit per sqrt(s)) and `integrated_random_walk` (per s^(3/2)): noise that walks, as a navigation's velocity errors integrate the gyros' angle random walk; default the column's field metadata of those names (the step stages set it), else none; `differenced_noise` (column unit): the std of a white error whose successive differences the column also carries (a counter's quantisation in a rate from angle increments), on top of the white `noise`: adjacent rows are then whitened exactly (generalised least squares); default the field metadata `differenced_noise`"),
             ParamDoc::optional("forgetting", "float", "1", "forgetting factor lambda in (0, 1]; 1 = ordinary least squares over all used rows"),
             ParamDoc::optional("time", "string", "\"time\"", "the time column (Float64), copied to the history and residuals"),
             ParamDoc::optional("decimate", "integer", "1", "use rows 0, k, 2k, ... (by row index)"),
@@ -304,13 +331,22 @@ impl RlsStage {
         }
         let mut regressors = Vec::new();
         for (a, m) in p.measurements.iter().enumerate() {
-            if !positive(m.noise) {
+            if let Some(noise) = m.noise
+                && !positive(noise)
+            {
                 errors.push(ParamError::new(
                     format!("measurements[{a}].noise"),
                     format!(
-                        "{}: the noise std must be positive and finite (in the column's unit)",
-                        m.noise
+                        "{noise}: the noise std must be positive and finite (in the column's unit)"
                     ),
+                ));
+            }
+            if let Some(d) = m.differenced_noise
+                && !(d.is_finite() && d >= 0.0)
+            {
+                errors.push(ParamError::new(
+                    format!("measurements[{a}].differenced_noise"),
+                    format!("{d}: must be finite and >= 0 (in the column's unit)"),
                 ));
             }
             match &m.regressors {
@@ -418,6 +454,40 @@ impl RlsStage {
                 } else {
                     unit(c, &format!("measurements[{a}]"), &mut errors);
                 }
+            }
+        }
+        for (a, m) in p.measurements.iter().enumerate() {
+            if schema.field_with_name(&m.column).is_err() {
+                continue;
+            }
+            let (noise, differenced) = resolved_noise(schema, m);
+            match noise {
+                None => errors.push(
+                    PlanError::invalid(format!(
+                        "no noise for `{}`: give `noise` (std in the column's unit), or make the column with a stage that writes its field metadata `{NOISE_KEY}`",
+                        m.column
+                    ))
+                    .at_param(Some(&format!("measurements[{a}].noise"))),
+                ),
+                Some(n) if !(n.is_finite() && n > 0.0) => errors.push(
+                    PlanError::invalid(format!(
+                        "`{}`'s field metadata `{NOISE_KEY}` is {n}: the noise std must be positive and finite",
+                        m.column
+                    ))
+                    .at_param(Some(&format!("measurements[{a}].noise"))),
+                ),
+                Some(_) => {}
+            }
+            if let Some(d) = differenced
+                && !(d.is_finite() && d >= 0.0)
+            {
+                errors.push(
+                    PlanError::invalid(format!(
+                        "`{}`'s field metadata `{DIFFERENCED_NOISE_KEY}` is {d}: must be finite and >= 0",
+                        m.column
+                    ))
+                    .at_param(Some(&format!("measurements[{a}].differenced_noise"))),
+                );
             }
         }
         if let Some(w) = &p.filter
@@ -530,7 +600,16 @@ impl Stage for RlsStage {
         };
         let initial: Vec<f64> = p.states.iter().map(|s| s.initial).collect();
         let prior: Vec<f64> = p.states.iter().map(|s| s.prior).collect();
-        let r: Vec<f64> = p.measurements.iter().map(|c| c.noise * c.noise).collect();
+        // Every measurement has a noise here: `layout` checked it.
+        let (noise, differenced): (Vec<f64>, Vec<Option<f64>>) = p
+            .measurements
+            .iter()
+            .map(|mp| {
+                let (n, d) = resolved_noise(input.schema(), mp);
+                (n.unwrap_or(f64::NAN), d.filter(|&d| d > 0.0))
+            })
+            .unzip();
+        let r: Vec<f64> = noise.iter().map(|n| n * n).collect();
         // The measurements' random-walk noise, from the params or the columns' metadata.
         let walks: Vec<(f64, f64)> = p
             .measurements
@@ -553,11 +632,7 @@ impl Stage for RlsStage {
             })
             .collect();
         let walking = walks.iter().any(|&(a, b)| a > 0.0 || b > 0.0);
-        if walking
-            && p.measurements
-                .iter()
-                .any(|mp| mp.differenced_noise.is_some())
-        {
+        if walking && differenced.iter().any(Option::is_some) {
             return Err(StageError::data(
                 "a measurement noise cannot both walk and be differenced here: give `random_walk`/`integrated_random_walk` or `differenced_noise`, not both",
             ));
@@ -569,10 +644,10 @@ impl Stage for RlsStage {
         let mut scratch = RlsScratch::new(n, m);
         let (mut h, mut z) = (vec![0.0; m * n], vec![0.0; m]);
         // Differenced noise: the rows whitened on the fly (see `Differenced`).
-        let mut whiten: Vec<Option<Differenced>> = p
-            .measurements
+        let mut whiten: Vec<Option<Differenced>> = differenced
             .iter()
-            .map(|mp| mp.differenced_noise.map(|d| Differenced::new(mp.noise, d)))
+            .zip(&noise)
+            .map(|(d, &n)| d.map(|d| Differenced::new(n, d)))
             .collect();
         if whiten.iter().all(Option::is_none) {
             whiten.clear();
@@ -693,7 +768,7 @@ impl Stage for RlsStage {
                         mp.column,
                         st.mean_square.sqrt(),
                         st.lag1,
-                        mp.noise
+                        noise[a]
                     ));
                 }
                 scale = scale.max(f);

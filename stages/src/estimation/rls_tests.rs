@@ -756,3 +756,67 @@ fn differenced_noise_is_whitened_into_generalised_least_squares() {
         "{f}"
     );
 }
+
+#[test]
+fn the_noise_can_come_from_the_measurement_columns_metadata() {
+    use super::rls::{DIFFERENCED_NOISE_KEY, NOISE_KEY};
+    let d = data(5);
+    let plain = table(&d, default_names, vec![]);
+    let with_md = |md: &[(&str, &str)]| {
+        let schema = plain.schema();
+        let fields: Vec<Field> = schema
+            .fields()
+            .iter()
+            .map(|f| {
+                if f.name() == "v_e" {
+                    let mut m = f.metadata().clone();
+                    m.extend(md.iter().map(|(k, v)| ((*k).to_owned(), (*v).to_owned())));
+                    f.as_ref().clone().with_metadata(m)
+                } else {
+                    f.as_ref().clone()
+                }
+            })
+            .collect();
+        let schema: SchemaRef = Arc::new(Schema::new(fields));
+        let batches = plain
+            .batches()
+            .iter()
+            .map(|b| {
+                arrow::record_batch::RecordBatch::try_new(schema.clone(), b.columns().to_vec())
+                    .unwrap()
+            })
+            .collect();
+        Table::new(schema, batches).unwrap()
+    };
+    let states = "states = [{ name = \"dK_z\", prior = 1e3 }, { name = \"eps_z\", prior = 1e3 }]\n";
+    let given = format!(
+        "{states}measurements = [{{ column = \"v_e\", noise = 0.02, differenced_noise = 0.01 }}]"
+    );
+    let from_md = format!("{states}measurements = [{{ column = \"v_e\" }}]");
+    let (a, _) = run(&given, &plain).unwrap();
+    let t = with_md(&[(NOISE_KEY, "2e-2"), (DIFFERENCED_NOISE_KEY, "1e-2")]);
+    let (b, _) = run(&from_md, &t).unwrap();
+    for c in ["value", "std_model", "std"] {
+        assert_eq!(
+            a[0].f64_values(c).unwrap(),
+            b[0].f64_values(c).unwrap(),
+            "{c}"
+        );
+    }
+    // A given noise wins over the metadata.
+    let (c, _) = run(&given, &t).unwrap();
+    assert_eq!(
+        a[0].f64_values("value").unwrap(),
+        c[0].f64_values("value").unwrap()
+    );
+    // Neither: a plan error naming the measurement; a bad metadata value likewise.
+    let e = plan_errors(&from_md, plain.schema().clone());
+    assert!(
+        e.iter()
+            .any(|(p, m)| p.as_deref() == Some("measurements[0].noise")
+                && m.contains("no noise for `v_e`")),
+        "{e:?}"
+    );
+    let e = plan_errors(&from_md, with_md(&[(NOISE_KEY, "-1")]).schema().clone());
+    assert!(e.iter().any(|(_, m)| m.contains("is -1")), "{e:?}");
+}

@@ -31,13 +31,14 @@ use super::motion::{
 };
 use super::parameter_list;
 use crate::columns::unit_in;
-use crate::estimation::rls::RANDOM_WALK_KEY;
+use crate::estimation::rls::{DIFFERENCED_NOISE_KEY, NOISE_KEY, RANDOM_WALK_KEY};
 use crate::kernels::gap_fill::grid_map;
 use crate::kernels::rate_regressors::{
     RATE_PARAMETERS, RateParameter, rate_parameter, rate_regressors,
 };
 use crate::kernels::simulate::geometry::{DEG_PER_H, earth_rate_enu};
 use crate::navigation::setup::{self, AngleSource, default_outer, plan_latitude};
+use crate::signal::scale::PULSE_WEIGHT_KEY;
 use crate::signal::sync::SOURCE_COLUMN_KEY;
 use crate::units::Kind;
 
@@ -48,15 +49,31 @@ pub enum RateStep {
     ThreeB,
 }
 
-/// A block is used only if neither table rate changes across it by more than this, deg/s
-/// (the second half's mean rate against the first half's). Why: while a rate changes at
-/// `alpha`, a residual delay `d_tau` of the angles is a rate error `alpha d_tau`; `sync` leaves
-/// microseconds, so keeping that below 0.001 deg/h needs `alpha` below about 0.03 deg/s^2, a
-/// change of 0.015 deg/s over a 1-s block. The threshold sits there, 30 times above what the
-/// encoder's 1e-4 deg resolution makes of half-block rates and 15 times above a precision
-/// table's rate stability (1e-5 of 60 deg/s, methods.md 12.10). Spin-ups, reversals and stops
-/// are left out; what they would add is only what the delay and the in-row rate change distort.
+/// A block is used only if neither table rate changes by more than this, deg/s, across the
+/// window of [`STEADY_WINDOW_S`] centred on it (the second half's mean rate against the first
+/// half's). Why: while a rate changes at `alpha`, a residual delay `d_tau` of the angles is a
+/// rate error `alpha d_tau`; `sync` leaves microseconds, so keeping that below 0.001 deg/h needs
+/// `alpha` below about 0.03 deg/s^2, a change of 0.015 deg/s over 1 s. The threshold sits
+/// there, 30 times above what the encoder's 1e-4 deg resolution makes of half-second rates and
+/// 15 times above a precision table's rate stability (1e-5 of 60 deg/s, methods.md 12.10).
+/// Spin-ups, reversals and stops are left out; what they would add is only what the delay and
+/// the in-row rate change distort.
 const STEADY_DEG_S: f64 = 0.01;
+
+/// The window [`STEADY_DEG_S`] is judged over, s (a block's own length if longer). Why not the
+/// block: the encoder's quantisation makes the half-block rates of a short block noisy (1e-4
+/// deg over 10 ms is 0.01 deg/s), and a test on them would drop steady blocks at random.
+const STEADY_WINDOW_S: f64 = 1.0;
+
+/// A block whose inner table rate is below this, deg/s, is a rest and is left out. Why: the
+/// model being fitted is the rate-biased one, and at rest a rate-biased RLG is either locked
+/// (its input, the Earth rate, is far below a lock-in of 0.01-0.1 deg/s, so it counts
+/// nothing) or switched to dither (methods.md 9, mode switching); in neither are its errors the
+/// rate-biased ones. The threshold sits at the usual mode switch, ten times above the largest
+/// lock-in and still below any test procedure's inner rate (tens of deg/s). With the outer
+/// axis turning one way, rests are also the only blocks that would tell a first harmonic from
+/// the outer-rate terms, so what they told would be the wrong model's.
+const REST_DEG_S: f64 = 1.0;
 
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -79,6 +96,8 @@ pub struct RateStepParams {
     pub angle: bool,
     #[serde(default)]
     pub arw_deg_rth: Option<f64>,
+    #[serde(default)]
+    pub encoder_resolution_deg: Option<f64>,
 }
 
 fn default_block() -> f64 {
@@ -192,9 +211,16 @@ pub fn factory(step: RateStep) -> TypedFactory<RateStepParams> {
                 "arw_deg_rth",
                 "float",
                 "none",
-                "with `angle`: the gyros' angle random walk N, written to the residual columns' field metadata `random_walk` (60 N arcsec/sqrt(s)) for `rls`'s std",
+                "the gyros' angle random walk N, for `rls`'s noise, written to the residual columns' field metadata: in rate, `noise` = 60 N / sqrt(block_s) deg/h (the white part of a block mean) and `differenced_noise` = the counters' and encoders' quantisation (w / sqrt(12) / block_s deg/h per block end, w the largest pulse weight of the file metadata `pulse_weight_arcsec`, with `encoder_resolution_deg` added in quadrature), which `rls` whitens exactly; with `angle`, `random_walk` (60 N arcsec/sqrt(s))",
             )
             .unit("deg/sqrt(h)"),
+            ParamDoc::optional(
+                "encoder_resolution_deg",
+                "float",
+                "0",
+                "with `arw_deg_rth` in rate: the turntable encoders' resolution, whose quantisation at the block ends is part of `differenced_noise`",
+            )
+            .unit("deg"),
         ],
         inputs: vec![PortDoc::new(
             "in",
@@ -247,10 +273,18 @@ pub fn factory(step: RateStep) -> TypedFactory<RateStepParams> {
                 "must be a finite number >= 0",
             ));
         }
-        if p.arw_deg_rth.is_some() && !p.angle {
+        if p.encoder_resolution_deg
+            .is_some_and(|r| !(r.is_finite() && r >= 0.0))
+        {
             errors.push(ParamError::new(
-                "arw_deg_rth",
-                "is used with `angle = true` only: in rate the angle random walk is white noise, given by `rls`'s `noise`",
+                "encoder_resolution_deg",
+                "must be a finite number >= 0",
+            ));
+        }
+        if p.encoder_resolution_deg.is_some() && (p.angle || p.arw_deg_rth.is_none()) {
+            errors.push(ParamError::new(
+                "encoder_resolution_deg",
+                "is part of the rate-domain noise the stage writes: it needs `arw_deg_rth` and not `angle`",
             ));
         }
         if !(p.block_s.is_finite() && p.block_s > 0.0) {
@@ -403,15 +437,47 @@ impl RateStepStage {
         })
     }
 
+    /// The noise of a block mean in rate, deg/h, from the ARW and the quantisation: the white
+    /// part and the std of the error at each block end (`None` without a known pulse weight).
+    fn rate_noise(&self, input: &Schema) -> Option<(f64, Option<f64>)> {
+        let n = self.p.arw_deg_rth.filter(|_| !self.p.angle)?;
+        // N deg/sqrt(h) over a block of T s: 60 N / sqrt(T) deg/h.
+        let white = 60.0 * n / self.p.block_s.sqrt();
+        // A counter reads its angle to a uniform error of one pulse w, std w / sqrt(12), at
+        // each block end; a b-frame axis is a unit combination of the three counters, so the
+        // largest weight bounds it (exact for equal weights). The encoders' error adds the same
+        // way (exactly on z, as a bound on x and y). arcsec over the block in s is deg/h.
+        let w = pulse_weights(input)?.into_iter().fold(0.0f64, f64::max);
+        let e = self.p.encoder_resolution_deg.unwrap_or(0.0) * 3600.0;
+        Some((
+            white,
+            Some((w * w + e * e).sqrt() / 12f64.sqrt() / self.p.block_s),
+        ))
+        .map(|(a, b)| (a, b.filter(|b| *b > 0.0)))
+    }
+
     fn schema(&self, input: &Schema) -> SchemaRef {
         let measured = if self.p.angle { "arcsec" } else { "deg/h" };
         let mut fields: Vec<Field> = vec![field("time", DataType::Float64, Some("s"))];
+        let rate_noise = self.rate_noise(input).or_else(|| {
+            // No pulse weight: the white part only (the plan warns).
+            self.p
+                .arw_deg_rth
+                .filter(|_| !self.p.angle)
+                .map(|n| (60.0 * n / self.p.block_s.sqrt(), None))
+        });
         for axis in axes(self.step) {
             let f = field(axis, DataType::Float64, Some(measured));
             let mut md = f.metadata().clone();
             if let (true, Some(n)) = (self.p.angle, self.p.arw_deg_rth) {
                 // N deg/sqrt(h) = 3600 N arcsec / 60 sqrt(s).
                 md.insert(RANDOM_WALK_KEY.to_owned(), format!("{:e}", 60.0 * n));
+            }
+            if let Some((white, differenced)) = rate_noise {
+                md.insert(NOISE_KEY.to_owned(), format!("{white:e}"));
+                if let Some(d) = differenced {
+                    md.insert(DIFFERENCED_NOISE_KEY.to_owned(), format!("{d:e}"));
+                }
             }
             fields.push(f.with_metadata(md));
         }
@@ -471,7 +537,7 @@ impl RateStepStage {
         };
         if !reverses {
             ctx.warn(format!(
-                "the outer axis turns one way only: a first harmonic of the inner angle (the c1_/s1_ states) has the shape of {} times the outer rate, so they come out with the harmonics' std (A / beta_dot); a step-3 record whose outer axis reverses separates them",
+                "the outer axis turns one way only: a first harmonic of the inner angle (the c1_/s1_ states) has the shape of {} times the outer rate: this record cannot tell them apart, so they come out with the std of the harmonic states' prior; a step-3 record whose outer axis reverses separates them",
                 outer_terms.join(", ")
             ));
         }
@@ -495,6 +561,11 @@ impl Stage for RateStepStage {
             .whole_series();
         for w in layout.warnings {
             plan = plan.warn(w);
+        }
+        if self.p.arw_deg_rth.is_some() && !self.p.angle && self.rate_noise(&inputs[0]).is_none() {
+            plan = plan.warn(format!(
+                "the input has no pulse weight (file metadata `{PULSE_WEIGHT_KEY}`): the noise written for `rls` is the angle random walk alone, without the counters' quantisation, which at 1\" pulses is most of a short block's noise; `rls`'s noise_scale will show it"
+            ));
         }
         Ok(plan)
     }
@@ -590,22 +661,43 @@ impl Stage for RateStepStage {
             )));
         }
         let steady_rad_s = STEADY_DEG_S.to_radians();
-        let keep: Vec<usize> = (0..r.rows.len())
-            .filter(|&b| r.rate_changes[b].iter().all(|c| c.abs() <= steady_rad_s))
+        let half = (layout
+            .block
+            .max((STEADY_WINDOW_S * layout.fs).round() as usize)
+            / 2)
+        .max(1);
+        let steady: Vec<usize> = (0..r.rows.len())
+            .filter(|&b| {
+                let centre = r.rows[b] + 1 - layout.block.div_ceil(2);
+                [&theta, &beta].iter().all(|a| {
+                    rate_change(a, &time, centre, half).is_some_and(|c| c.abs() <= steady_rad_s)
+                })
+            })
             .collect();
-        let dropped = r.rows.len() - keep.len();
+        let dropped = r.rows.len() - steady.len();
         if dropped > 0 {
             let first = (0..r.rows.len())
-                .find(|b| !keep.contains(b))
+                .find(|b| steady.binary_search(b).is_err())
                 .map_or(0.0, |b| time[r.rows[b]]);
             ctx.warn(format!(
-                "{dropped} of {} blocks left out because a table rate changes across them by more than {STEADY_DEG_S} deg/s (spin-ups, reversals, stops; the first ends at t = {first:.3} s): there a residual delay and the rate change within a row distort the kinematic rate",
+                "{dropped} of {} blocks left out because a table rate changes by more than {STEADY_DEG_S} deg/s across the {STEADY_WINDOW_S} s around them (spin-ups, reversals, stops; the first ends at t = {first:.3} s): there a residual delay and the rate change within a row distort the kinematic rate",
                 r.rows.len()
+            ));
+        }
+        let rest_rad_s = REST_DEG_S.to_radians();
+        let (keep, rests): (Vec<usize>, Vec<usize>) = steady
+            .into_iter()
+            .partition(|&b| r.rates[b][0].abs() >= rest_rad_s);
+        if let Some(&first) = rests.first() {
+            ctx.warn(format!(
+                "{} blocks at rest left out (inner rate below {REST_DEG_S} deg/s; the first ends at t = {:.3} s): a rate-biased gyro at rest is locked or dithered, so its errors there are not the ones the step fits",
+                rests.len(),
+                time[r.rows[first]]
             ));
         }
         if keep.is_empty() {
             return Err(StageError::data(
-                "no block with steady table rates: the step needs stretches of constant rotation",
+                "no block with a steady, turning inner axis: the step needs stretches of constant rotation",
             ));
         }
         let col = |v: Vec<f64>| -> ArrayRef { Arc::new(Float64Array::from(v)) };
@@ -650,4 +742,26 @@ impl Stage for RateStepStage {
             ctx.batch_rows,
         )?])
     }
+}
+
+/// The file's pulse weights, arcsec (one or three values of the schema metadata).
+fn pulse_weights(schema: &Schema) -> Option<Vec<f64>> {
+    let text = schema.metadata().get(PULSE_WEIGHT_KEY)?;
+    let w: Vec<f64> = text
+        .split(',')
+        .map(|v| v.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .ok()?;
+    (!w.is_empty() && w.iter().all(|x| x.is_finite() && *x > 0.0)).then_some(w)
+}
+
+/// The mean rate of `angle` over the `half` rows after `centre` minus that over the `half` rows
+/// before it, per s of `time`; `None` where the record ends within the window.
+fn rate_change(angle: &[f64], time: &[f64], centre: usize, half: usize) -> Option<f64> {
+    let (lo, hi) = (centre.checked_sub(half)?, centre + half);
+    if hi >= angle.len() {
+        return None;
+    }
+    let rate = |a: usize, b: usize| (angle[b] - angle[a]) / (time[b] - time[a]);
+    Some(rate(centre, hi) - rate(lo, centre))
 }

@@ -27,9 +27,12 @@ fn estimate(s: RateStep, name: &str, known: &[(&str, f64)]) -> Vec<(String, f64)
     let p = with_errors(noise_free(name, preset(name).unwrap().duration_s));
     let input = prepared(&p, true, known);
     let (out, warnings) = step(s, "", &input).unwrap();
-    // The spin-ups, reversals and stops are left out, and said so; nothing else is wrong.
+    // The spin-ups, reversals and stops are left out, and the rests, and said so; nothing
+    // else is wrong.
     assert!(
-        warnings.len() == 1 && warnings[0].contains("blocks left out because a table rate changes"),
+        warnings.len() == 2
+            && warnings[0].contains("blocks left out because a table rate changes")
+            && warnings[1].contains("blocks at rest left out"),
         "{warnings:?}"
     );
     let names = default_parameters(s);
@@ -142,9 +145,63 @@ fn the_running_sums_give_the_same_errors_and_walk_with_the_arw() {
         let tolerance = if want == 0.0 { 1e-4 } else { 1e-3 * want.abs() };
         assert!((x - want).abs() < tolerance, "{n}: {x} vs {want}");
     }
-    // The walk belongs to the running sums only.
-    let e = step(RateStep::Two, "arw_deg_rth = 0.001", &input).unwrap_err();
-    assert!(e.contains("`angle = true` only"), "{e}");
+}
+
+#[test]
+fn in_rate_the_arw_and_the_quantisation_are_written_for_rls() {
+    use crate::estimation::rls::{DIFFERENCED_NOISE_KEY, NOISE_KEY};
+    use crate::signal::scale::PULSE_WEIGHT_KEY;
+    let input = prepared(&noise_free("step1", 60.0), true, &[]);
+    let with_weight = |w: Option<&str>| {
+        let mut md = input.schema().metadata().clone();
+        match w {
+            Some(w) => md.insert(PULSE_WEIGHT_KEY.to_owned(), w.to_owned()),
+            None => md.remove(PULSE_WEIGHT_KEY),
+        };
+        let schema = std::sync::Arc::new(input.schema().as_ref().clone().with_metadata(md));
+        let batches = input
+            .batches()
+            .iter()
+            .map(|b| {
+                arrow::record_batch::RecordBatch::try_new(schema.clone(), b.columns().to_vec())
+                    .unwrap()
+            })
+            .collect();
+        Table::new(schema, batches).unwrap()
+    };
+    let md = |out: &Table, key: &str| -> Option<f64> {
+        out.schema()
+            .field_with_name("r_y")
+            .unwrap()
+            .metadata()
+            .get(key)
+            .map(|v| v.parse().unwrap())
+    };
+    // 0.1-s blocks: 60 N / sqrt(0.1) deg/h white; the largest pulse (2") and the encoder's
+    // 1e-4 deg (0.36") in quadrature, / sqrt(12) / 0.1 s per block end.
+    let params = "block_s = 0.1\narw_deg_rth = 0.001\nencoder_resolution_deg = 1e-4";
+    let (out, w) = step(RateStep::Two, params, &with_weight(Some("1.0, 2.0, 1.5"))).unwrap();
+    let white = md(&out, NOISE_KEY).unwrap();
+    let ends = md(&out, DIFFERENCED_NOISE_KEY).unwrap();
+    assert!((white - 0.06 / 0.1f64.sqrt()).abs() < 1e-12, "{white}");
+    let want = (4.0f64 + 0.36 * 0.36).sqrt() / 12f64.sqrt() / 0.1;
+    assert!((ends - want).abs() < 1e-12, "{ends} vs {want}");
+    assert!(!w.iter().any(|w| w.contains("no pulse weight")), "{w:?}");
+    // Without a pulse weight: the white part, and a warning that the quantisation is missing.
+    let (out, w) = step(RateStep::Two, params, &with_weight(None)).unwrap();
+    assert!(md(&out, NOISE_KEY).is_some());
+    assert!(md(&out, DIFFERENCED_NOISE_KEY).is_none());
+    assert!(w.iter().any(|w| w.contains("no pulse weight")), "{w:?}");
+    // The encoder's resolution is part of that noise only.
+    let e = step(RateStep::Two, "encoder_resolution_deg = 1e-4", &input).unwrap_err();
+    assert!(e.contains("needs `arw_deg_rth`"), "{e}");
+    let e = step(
+        RateStep::Two,
+        "arw_deg_rth = 0.001\nencoder_resolution_deg = -1",
+        &input,
+    )
+    .unwrap_err();
+    assert!(e.contains("encoder_resolution_deg"), "{e}");
 }
 
 #[test]
