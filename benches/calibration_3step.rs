@@ -12,7 +12,7 @@ use common::write_recording;
 use criterion::{Criterion, criterion_group, criterion_main};
 use sagnac_engine::config::{UnsetVars, parse_pipeline};
 use sagnac_engine::diagnostic::SourceFile;
-use sagnac_engine::exec::{NoProgress, execute};
+use sagnac_engine::exec::{NoProgress, execute_into};
 use sagnac_engine::plan::{PlannedPipeline, plan_pipeline};
 use sagnac_engine::stage::CreateCtx;
 use sagnac_stages::kernels::simulate::preset;
@@ -72,7 +72,10 @@ fn bench(c: &mut Criterion) {
         sets.push(("passes", passes.to_string()));
         let plan = planned(&sets);
         group.bench_function(format!("passes_{passes}"), |b| {
-            b.iter(|| execute(&plan, &[], 65_536, &NoProgress).expect("recipe"));
+            // The recipe's convergence plots need a result directory.
+            b.iter(|| {
+                execute_into(&plan, &[], 65_536, Some(dir.path()), &NoProgress).expect("recipe")
+            });
         });
     }
     group.finish();
