@@ -123,10 +123,11 @@ fn noise_free_records_give_back_every_mode_difference_and_compensate_reads_the_r
             "{name}: one update per pass"
         );
     }
-    // Where the parameters come from (methods.md 3.1-3.3): dK_z and eps_z in velocity, the
-    // tilts toward z and the x/y biases in rate, step 3's five from 3 or 3b, whichever has the
-    // smaller std.
-    assert_eq!(row(&summary, "dK_z")["step"], "step1");
+    // Where the parameters come from (methods.md 3.1-3.3): dK_z from step 1 (velocity) or 2
+    // (rate), the tilts toward z and the x/y biases in rate, step 3's five from 3 or 3b,
+    // whichever has the smaller std.
+    let dk_z = row(&summary, "dK_z")["step"].as_str().unwrap().to_owned();
+    assert!(dk_z == "step1" || dk_z == "step2", "dK_z: {dk_z}");
     assert_eq!(row(&summary, "gamma_yz")["domain"], "rate");
     assert_eq!(row(&summary, "eps_x")["step"], "step2");
     for name in ["dK_x", "dK_y", "gamma_yx", "gamma_zx", "gamma_zy"] {

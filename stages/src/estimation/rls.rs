@@ -107,6 +107,38 @@ pub struct StateParams {
     pub prior: f64,
     #[serde(default)]
     pub initial: f64,
+    /// The state's own wander over the record (a bias instability): see [`Instability`].
+    #[serde(default)]
+    pub instability: Option<Instability>,
+}
+
+/// A state that wanders as a first-order Gauss-Markov process about a constant (a gyro's bias
+/// instability): the data see its mean over the record, not the constant a calibration is
+/// for, so the std adds that mean's scatter, `std^2 g(T / tau_s)` with
+/// `g(u) = 2 (u - 1 + e^-u) / u^2` (1 for a record much shorter than `tau_s`, `2 tau_s / T`
+/// for a much longer one), `T` the time the used rows span. From an Allan deviation: a
+/// Gauss-Markov process's peaks at about 0.62 `std` near an averaging time of 1.9 `tau_s`.
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Instability {
+    /// Steady-state std, in the state's unit.
+    pub std: f64,
+    /// Correlation time, in the time column's unit.
+    pub tau_s: f64,
+}
+
+impl Instability {
+    /// The std of the process's mean over a span `t` about its constant.
+    pub fn std_of_mean(&self, t: f64) -> f64 {
+        let u = t.max(0.0) / self.tau_s;
+        // 2 (u - 1 + e^-u) / u^2, by its series where the difference cancels.
+        let g = if u < 1e-3 {
+            1.0 - u / 3.0 + u * u / 12.0
+        } else {
+            2.0 * (u + (-u).exp_m1()) / (u * u)
+        };
+        self.std * g.sqrt()
+    }
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -236,7 +268,7 @@ pub fn factory() -> TypedFactory<RlsParams> {
         kind: "rls".into(),
         summary: "Recursive least squares (methods.md 3.0, paper Eq. 12) of named states from measurement columns and their regressor columns: one update per used row with the row's measurements z, regressors H (one column per measurement and state) and the given noise; prior x0 = initial, P0 = diag(prior^2); forgetting factor lambda (an effective window of 1/(1-lambda) rows); Joseph-form covariance update. Non-finite values in a used row are an error (leave such rows out with `where`); a state the data leave with less than 1 % of its prior variance removed is reported as not observable.".into(),
         params: vec![
-            ParamDoc::required("states", "[{ name, unit, prior, initial }]", "the unknowns: `name`, `unit` (text for the outputs, default \"\"), `prior` (prior std in that unit, > 0; a generous bound, not a huge number: the covariance form loses digits to a prior far wider than the data, 7e-11 of relative precision at 1.4e5 times the final std and 1e-7 at 5e6 in the kernel's test), `initial` (prior mean, default 0)"),
+            ParamDoc::required("states", "[{ name, unit, prior, initial, instability }]", "the unknowns: `name`, `unit` (text for the outputs, default \"\"), `prior` (prior std in that unit, > 0; a generous bound, not a huge number: the covariance form loses digits to a prior far wider than the data, 7e-11 of relative precision at 1.4e5 times the final std and 1e-7 at 5e6 in the kernel's test), `initial` (prior mean, default 0), `instability = { std, tau_s }` (the state wanders as a first-order Gauss-Markov process about its constant, as a gyro bias does: the data see its mean over the record, so `std` adds that mean's scatter, std sqrt(g(T/tau_s)), g(u) = 2 (u - 1 + e^-u)/u^2, T the used rows' span; from an Allan deviation, such a process peaks at about 0.62 std near 1.9 tau_s)"),
             ParamDoc::required("measurements", "[{ column, noise, regressors, random_walk, integrated_random_walk, differenced_noise }]", "the measured columns (Float64): `column`, `noise` (std in the column's unit, > 0; default the column's field metadata `noise`, which the rate step stages write from the ARW they are given), `regressors` (one Float64 column per state, in the order of `states`; default `\"<column>.<state>\"`, e.g. `v_e.dK_z`), `random_walk` (column unit per sqrt(s)) and `integrated_random_walk` (per s^(3/2)): noise that walks, as a navigation's velocity errors integrate the gyros' angle random walk; default the column's field metadata of those names (the step stages set it), else none; `differenced_noise` (column unit): the std of a white error whose successive differences the column also carries (a counter's quantisation in a rate from angle increments), on top of the white `noise`: adjacent rows are then whitened exactly (generalised least squares); default the field metadata `differenced_noise`"),
             ParamDoc::optional("forgetting", "float", "1", "forgetting factor lambda in (0, 1]; 1 = ordinary least squares over all used rows"),
             ParamDoc::optional("time", "string", "\"time\"", "the time column (Float64), copied to the history and residuals"),
@@ -246,7 +278,7 @@ pub fn factory() -> TypedFactory<RlsParams> {
         inputs: vec![PortDoc::new("in", "a table with the time, the measurement and the regressor columns (Float64)")],
         optional_inputs: 0,
         outputs: vec![
-            PortDoc::new("estimate", "one row per state: `parameter`, `value`, `std` (`std_model` times `noise_scale`), `std_model` (the white-noise std of the given `noise`), `prior_std` (in the state's unit), `unit`, `information` (1 - (std_model/prior_std)^2: the fraction of the prior variance the data removed; 0 = the data say nothing, negative = forgetting let the variance grow past the prior), `noise_scale` (>= 1: how much the innovations' size and serial correlation say the white-noise std understates), `std_walk` (the std the measurements' given random-walk noise makes, white part included; null without one); `std` is the larger of `std_model` times `noise_scale` and `std_walk`"),
+            PortDoc::new("estimate", "one row per state: `parameter`, `value`, `std` (`std_model` times `noise_scale`), `std_model` (the white-noise std of the given `noise`), `prior_std` (in the state's unit), `unit`, `information` (1 - (std_model/prior_std)^2: the fraction of the prior variance the data removed; 0 = the data say nothing, negative = forgetting let the variance grow past the prior), `noise_scale` (>= 1: how much the innovations' size and serial correlation say the white-noise std understates), `std_walk` (the std the measurements' given random-walk noise makes, white part included; null without one), `std_instability` (the std of the mean of the state's given `instability` over the span of the used rows; null without one); `std` is the larger of `std_model` times `noise_scale` and `std_walk`, with `std_instability` added in quadrature"),
             PortDoc::new("history", "one row per update: `time`, then for every state `<name>` and `<name>_std` (state's unit) after the update (the convergence curves)"),
             PortDoc::new("residuals", "one row per update: `time`, then for every measurement the innovation z - H x before the update (named like the measurement column, same unit) and its predicted std `<column>_std`, sqrt of the diagonal of H P H^T / lambda + R"),
         ],
@@ -287,6 +319,17 @@ impl RlsStage {
                 errors.push(ParamError::new(
                     format!("states[{i}].name"),
                     "must not be empty",
+                ));
+            }
+            if let Some(w) = s.instability
+                && !(w.std.is_finite() && w.std >= 0.0 && positive(w.tau_s))
+            {
+                errors.push(ParamError::new(
+                    format!("states[{i}].instability"),
+                    format!(
+                        "std = {}, tau_s = {}: the std must be finite and >= 0 (in the state's unit), tau_s positive and finite",
+                        w.std, w.tau_s
+                    ),
                 ));
             }
             if !positive(s.prior) {
@@ -523,6 +566,7 @@ impl RlsStage {
             f64_field("information", None),
             f64_field("noise_scale", None),
             Field::new("std_walk", DataType::Float64, true),
+            Field::new("std_instability", DataType::Float64, true),
         ]);
         let time = f64_field("time", units.time.as_deref());
         let mut history = vec![time.clone()];
@@ -655,13 +699,15 @@ impl Stage for RlsStage {
         let (mut z_prev, mut h_prev, mut r_row) = (vec![0.0; m], vec![0.0; m * n], r.clone());
         let (mut last_used, mut last_t): (Option<usize>, f64) = (None, f64::NAN);
         // The input's nominal row step: the whitening tells adjacent used rows from a gap by
-        // it, and the walks start one step before the first row.
-        let row_step = if whiten.is_empty() && !walking {
-            0.0
-        } else {
-            let mut d: Vec<f64> = time.windows(2).map(|w| w[1] - w[0]).collect();
-            if d.is_empty() { 0.0 } else { median(&mut d) }
-        };
+        // it, the walks start one step before the first row, and the span a wandering state
+        // is averaged over is one step longer than first to last row.
+        let row_step =
+            if whiten.is_empty() && !walking && p.states.iter().all(|s| s.instability.is_none()) {
+                0.0
+            } else {
+                let mut d: Vec<f64> = time.windows(2).map(|w| w[1] - w[0]).collect();
+                if d.is_empty() { 0.0 } else { median(&mut d) }
+            };
         let step_t = row_step * p.decimate as f64;
 
         let rows = input.num_rows();
@@ -811,12 +857,23 @@ impl Stage for RlsStage {
         if walking && p.forgetting != 1.0 {
             ctx.warn("the measurements' random-walk noise is used only without forgetting (forgetting = 1): `std` is the innovations' reading alone");
         }
+        // The states' own wander: the std of its mean over the span of the used rows.
+        let span = match (hist_time.first(), hist_time.last()) {
+            (Some(a), Some(b)) => b - a + step_t,
+            _ => 0.0,
+        };
+        let std_instability: Vec<Option<f64>> = p
+            .states
+            .iter()
+            .map(|s| s.instability.map(|w| w.std_of_mean(span)))
+            .collect();
         let std: Vec<f64> = std_model
             .iter()
             .enumerate()
             .map(|(j, s)| {
                 let white = s * scale;
-                std_walk.as_ref().map_or(white, |w| white.max(w[j]))
+                let noise = std_walk.as_ref().map_or(white, |w| white.max(w[j]));
+                std_instability[j].map_or(noise, |w| noise.hypot(w))
             })
             .collect();
         let information: Vec<f64> = std_model
@@ -854,6 +911,7 @@ impl Stage for RlsStage {
                     .map(|j| std_walk.as_ref().map(|w| w[j]))
                     .collect::<Vec<_>>(),
             )),
+            Arc::new(Float64Array::from(std_instability)),
         ];
         let history: Vec<ArrayRef> = std::iter::once(hist_time.clone())
             .chain(hist)

@@ -820,3 +820,102 @@ fn the_noise_can_come_from_the_measurement_columns_metadata() {
     let e = plan_errors(&from_md, with_md(&[(NOISE_KEY, "-1")]).schema().clone());
     assert!(e.iter().any(|(_, m)| m.contains("is -1")), "{e:?}");
 }
+
+#[test]
+fn the_std_of_a_wandering_mean_equals_the_double_sum_of_its_covariance() {
+    // Var(mean over T) = (1/T^2) int int std^2 exp(-|s - t| / tau): the discrete double sum on
+    // a fine grid against the closed form, from a span far shorter than tau to far longer.
+    let w = super::rls::Instability {
+        std: 0.7,
+        tau_s: 10.0,
+    };
+    for &t in &[1e-4, 0.01, 1.0, 10.0, 100.0, 2000.0] {
+        let n = 2000usize;
+        let dt = t / n as f64;
+        let rho = (-dt / w.tau_s).exp();
+        // sum_{i,j} rho^|i-j| = n + 2 sum_{k=1}^{n-1} (n - k) rho^k, midpoints of the cells.
+        let mut s = n as f64;
+        let mut rk = 1.0;
+        for k in 1..n {
+            rk *= rho;
+            s += 2.0 * (n - k) as f64 * rk;
+        }
+        let want = w.std * (s / (n * n) as f64).sqrt();
+        let got = w.std_of_mean(t);
+        assert!((got / want - 1.0).abs() < 2e-3, "T = {t}: {got} vs {want}");
+    }
+    assert!((w.std_of_mean(0.0) - 0.7).abs() < 1e-15);
+}
+
+#[test]
+fn a_state_that_wanders_is_covered_when_its_instability_is_given() {
+    // z = b + m_k + white, m first-order Gauss-Markov (std 0.3, tau 100 rows) over 1000 rows:
+    // the white-noise std of b (0.03) misses m's mean (0.13); with `instability` given, b is
+    // inside 2 std in about 95 % of 300 seeds.
+    let rows = 1000usize;
+    let (sigma, tau) = (0.3, 100.0);
+    let build = |seed: u64| {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut normal = || -> f64 { StandardNormal.sample(&mut rng) };
+        let rho = (-1.0f64 / tau).exp();
+        let mut m = sigma * normal();
+        let (mut t, mut z, mut h) = (vec![], vec![], vec![]);
+        for k in 0..rows {
+            t.push(k as f64);
+            z.push(0.5 + m + normal());
+            h.push(1.0);
+            m = rho * m + sigma * (1.0 - rho * rho).sqrt() * normal();
+        }
+        let schema: SchemaRef = Arc::new(Schema::new(vec![
+            Field::new("time", DataType::Float64, false),
+            Field::new("z", DataType::Float64, false),
+            Field::new("z.b", DataType::Float64, false),
+        ]));
+        let cols: Vec<ArrayRef> = [t, z, h]
+            .into_iter()
+            .map(|v| Arc::new(Float64Array::from(v)) as ArrayRef)
+            .collect();
+        Table::from_columns(schema, &cols, 1024).unwrap()
+    };
+    let m = "measurements = [{ column = \"z\", noise = 1.0 }]";
+    let with = format!(
+        "states = [{{ name = \"b\", prior = 100.0, instability = {{ std = {sigma}, tau_s = {tau} }} }}]\n{m}"
+    );
+    let without = format!("states = [{{ name = \"b\", prior = 100.0 }}]\n{m}");
+    let (out, _) = run(&with, &build(1)).unwrap();
+    let wander = out[0].f64_values("std_instability").unwrap()[0];
+    let want = super::rls::Instability {
+        std: sigma,
+        tau_s: tau,
+    }
+    .std_of_mean(rows as f64);
+    assert!((wander / want - 1.0).abs() < 1e-12, "{wander} vs {want}");
+    let (plain, _) = run(&without, &build(1)).unwrap();
+    assert!(plain[0].column("std_instability").unwrap().is_null(0));
+    let (mut inside_with, mut inside_without) = (0u32, 0u32);
+    let seeds = 300u32;
+    for seed in 0..seeds {
+        let t = build(500 + u64::from(seed));
+        for (params, count) in [(&with, &mut inside_with), (&without, &mut inside_without)] {
+            let (out, _) = run(params, &t).unwrap();
+            let v = out[0].f64_values("value").unwrap()[0];
+            let s = out[0].f64_values("std").unwrap()[0];
+            *count += u32::from((v - 0.5).abs() <= 2.0 * s);
+        }
+    }
+    let f = f64::from(inside_with) / f64::from(seeds);
+    let g = f64::from(inside_without) / f64::from(seeds);
+    eprintln!("inside 2 std: {f:.3} with the instability, {g:.3} without");
+    assert!(
+        (f - 0.95).abs() < 3.0 * (0.95 * 0.05 / f64::from(seeds)).sqrt(),
+        "{f}"
+    );
+    assert!(g < 0.7, "{g}");
+    // A bad instability is a parameter error.
+    let e = run(
+        "states = [{ name = \"b\", prior = 1.0, instability = { std = 0.1, tau_s = 0 } }]\nmeasurements = [{ column = \"z\", noise = 1.0 }]",
+        &build(1),
+    )
+    .unwrap_err();
+    assert!(e.contains("states[0].instability"), "{e}");
+}

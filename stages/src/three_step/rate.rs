@@ -136,10 +136,24 @@ fn kind(step: RateStep) -> &'static str {
     }
 }
 
-fn axes(step: RateStep) -> &'static [&'static str] {
+/// The residual axes a step writes: step 3b all three, step 2 x and y, and z as well when a
+/// parameter acts on it (the z gyro's scale factor and bias, separated there by the balanced
+/// +- inner rotation).
+fn axes(step: RateStep, params: &[RateParameter]) -> &'static [&'static str] {
+    let on_z = |p: &RateParameter| {
+        matches!(
+            p,
+            RateParameter::ScaleFactor(2)
+                | RateParameter::Misalignment(2, _)
+                | RateParameter::Bias(2)
+                | RateParameter::OuterAxisTilt
+                | RateParameter::Cos1(2)
+                | RateParameter::Sin1(2)
+        )
+    };
     match step {
-        RateStep::Two => &["r_x", "r_y"],
-        RateStep::ThreeB => &["r_x", "r_y", "r_z"],
+        RateStep::Two if !params.iter().any(on_z) => &["r_x", "r_y"],
+        _ => &["r_x", "r_y", "r_z"],
     }
 }
 
@@ -158,7 +172,10 @@ pub fn factory(step: RateStep) -> TypedFactory<RateStepParams> {
         kind: kind(step).into(),
         summary: format!(
             "{what}. Measurements and regressors for `rls`: block means of the compensated b-frame rates minus the rates the turntable's angles explain (body rate of C_b^n = R_x(beta) R_z(theta) plus the Earth rate), {} (deg/h), and r_<axis>.<parameter> (deg/h per ppm, arcsec or deg/h). Rows after lost rows are left out.",
-            axes(step).join(", ")
+            match step {
+                RateStep::Two => "r_x, r_y (and r_z when a parameter acts on the z gyro)",
+                RateStep::ThreeB => "r_x, r_y, r_z",
+            }
         ),
         params: vec![
             ParamDoc::optional(
@@ -466,7 +483,7 @@ impl RateStepStage {
                 .filter(|_| !self.p.angle)
                 .map(|n| (60.0 * n / self.p.block_s.sqrt(), None))
         });
-        for axis in axes(self.step) {
+        for axis in axes(self.step, &self.params) {
             let f = field(axis, DataType::Float64, Some(measured));
             let mut md = f.metadata().clone();
             if let (true, Some(n)) = (self.p.angle, self.p.arw_deg_rth) {
@@ -481,7 +498,7 @@ impl RateStepStage {
             }
             fields.push(f.with_metadata(md));
         }
-        for axis in axes(self.step) {
+        for axis in axes(self.step, &self.params) {
             for name in &self.names {
                 let unit = rate_parameter(name).map_or("", |(_, u)| u);
                 fields.push(field(
@@ -717,7 +734,7 @@ impl Stage for RateStepStage {
                 col(values)
             }
         };
-        let axes_used = axes(self.step).len();
+        let axes_used = axes(self.step, &self.params).len();
         let mut arrays = vec![col(keep.iter().map(|&b| time[r.rows[b]]).collect())];
         for i in 0..axes_used {
             arrays.push(out(keep

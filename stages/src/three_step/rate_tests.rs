@@ -71,6 +71,33 @@ fn noise_free_records_give_back_the_injected_errors_in_the_rate_domain() {
 }
 
 #[test]
+fn step_2_writes_the_z_axis_and_gives_back_the_z_gyros_errors_when_asked() {
+    // The balanced +- inner rotation of the step-1 record separates the z gyro's scale factor
+    // (odd in the rate) from its bias (even); without a z parameter there is no r_z.
+    let p = with_errors(noise_free("step1", preset("step1").unwrap().duration_s));
+    let input = prepared(&p, true, &[]);
+    let names = [
+        "eps_x", "eps_y", "gamma_xz", "gamma_yz", "dK_z", "eps_z", "c1_z", "s1_z",
+    ];
+    let params = format!("parameters = {names:?}");
+    let (out, _) = step(RateStep::Two, &params, &input).unwrap();
+    let x = least_squares(&out, &["r_x", "r_y", "r_z"], &names);
+    for (n, x) in names.iter().zip(x) {
+        eprintln!("{n}: {x:.6}");
+        // The z harmonics are nuisances: even with every error off the z residual keeps a
+        // first harmonic of 0.0026 deg/h (1.2e-8 of the inner rate; not yet explained), which
+        // they take up, orthogonal to the rest over whole revolutions.
+        if n.starts_with("c1") || n.starts_with("s1") {
+            continue;
+        }
+        let want = truth(n);
+        assert!((x - want).abs() < 1e-3 * want.abs(), "{n}: {x} vs {want}");
+    }
+    let (plain, _) = step(RateStep::Two, "", &input).unwrap();
+    assert!(plain.schema().field_with_name("r_z").is_err());
+}
+
+#[test]
 fn an_uncompensated_delay_is_flagged_and_biases_step_3b() {
     // Without sync the recorded angle lags by the simulator's 1 ms: the stage warns, and the
     // delay shows up in the inner offset (60 deg/s x 1 ms = 216 arcsec), not in the five.
