@@ -1,7 +1,7 @@
 //! Monte Carlo of `pipelines/calibration_3step.toml` (methods.md 3.5 item 4): pairs of step-1
 //! and step-3 records drawn over the conditions a lab's differ in (pulse weight, turntable
-//! delay, ARW, the inner axis's start angle, the outer axis turning one way or reversing,
-//! bias instability), each calibrated with three passes. Per parameter and condition: the RMS
+//! delay, ARW, the inner axis's start angle, rows lost on the link, the outer axis turning one
+//! way or reversing, bias instability), each calibrated with three passes. Per parameter and condition: the RMS
 //! error against the injected b' errors (the real gyros' constant biases included, as the
 //! b-frame sees them), against methods.md 3.5's tolerances, and the fraction of runs inside 3
 //! reported sigma.
@@ -54,6 +54,7 @@ struct Condition {
     delay_s: f64,
     arw: f64,
     start_deg: f64,
+    drops_per_hour: f64,
 }
 
 impl Condition {
@@ -67,6 +68,8 @@ impl Condition {
             delay_s: 0.0005 + 0.0025 * rng.random::<f64>(),
             arw: (0.0002f64.ln() + rng.random::<f64>() * 5f64.ln()).exp(),
             start_deg: 360.0 * rng.random::<f64>(),
+            // A serial link that loses a row now and then: 2 to 200 per hour.
+            drops_per_hour: (2f64.ln() + rng.random::<f64>() * 100f64.ln()).exp(),
         }
     }
 
@@ -94,6 +97,7 @@ impl Condition {
             format!("delay_s={}", self.delay_s),
             format!("arw_deg_rth=[{a},{a},{a}]", a = self.arw),
             format!("inner_start_deg={}", self.start_deg),
+            format!("drop_rate_per_hour={}", self.drops_per_hour),
             "lock_in_deg_s=0".into(),
             "sf_run_scatter_ppm=[0,0]".into(),
             "sf_drift_ppm=0".into(),

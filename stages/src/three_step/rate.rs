@@ -638,7 +638,7 @@ impl Stage for RateStepStage {
         let map = grid_map(&time, layout.fs);
         if !map.gaps.is_empty() {
             ctx.warn(format!(
-                "{} lost rows in {} gaps (first before row {}, t = {:.3} s): the row after each gap is left out of its block",
+                "{} lost rows in {} gaps (first before row {}, t = {:.3} s): the blocks they fall in are left out",
                 map.lost_rows(),
                 map.gaps.len(),
                 map.gaps[0].row,
@@ -701,6 +701,13 @@ impl Stage for RateStepStage {
                 r.rows.len()
             ));
         }
+        // A block with lost rows is left out whole: its quantisation error is no longer the
+        // difference of its two ends, which it shares with its neighbours (the whitening of
+        // `rls` then starts afresh after it), and the lost rows' angle is unknown.
+        let steady: Vec<usize> = steady
+            .into_iter()
+            .filter(|&b| r.counts[b] == layout.block)
+            .collect();
         let rest_rad_s = REST_DEG_S.to_radians();
         let (keep, rests): (Vec<usize>, Vec<usize>) = steady
             .into_iter()

@@ -259,3 +259,38 @@ fn harmonic_states_with_a_one_way_outer_axis_are_a_warning() {
     let (_, w) = step(RateStep::ThreeB, params, &prepared(&p, true, &[])).unwrap();
     assert!(!w.iter().any(|w| w.contains("one way")), "{w:?}");
 }
+
+#[test]
+fn a_block_with_lost_rows_is_left_out_and_the_rest_still_give_the_errors() {
+    // Rows lost mid-rotation (their pulses with them): the blocks they fall in go, the
+    // others are as before, and the noise-free estimates still come back.
+    let mut p = with_errors(noise_free("step1", preset("step1").unwrap().duration_s));
+    p.dropped_rows = vec![4_001, 4_002, 30_017, 90_555];
+    let input = prepared(&p, true, &[]);
+    let (out, w) = step(RateStep::Two, "", &input).unwrap();
+    assert!(
+        w.iter()
+            .any(|w| w.contains("4 lost rows in 3 gaps") && w.contains("left out")),
+        "{w:?}"
+    );
+    let full = prepared(
+        &with_errors(noise_free("step1", preset("step1").unwrap().duration_s)),
+        true,
+        &[],
+    );
+    let (all, _) = step(RateStep::Two, "", &full).unwrap();
+    // At most one block per gap (a gap in a spin-up or reversal falls in a block already out).
+    let gone = all.num_rows() - out.num_rows();
+    assert!((1..=3).contains(&gone), "{gone}");
+    let names = default_parameters(RateStep::Two);
+    let x = least_squares(&out, &["r_x", "r_y"], names);
+    for (n, x) in names.iter().zip(x) {
+        let want = if n.starts_with("c1") || n.starts_with("s1") {
+            0.0
+        } else {
+            truth(n)
+        };
+        let tolerance = if want == 0.0 { 1e-4 } else { 1e-3 * want.abs() };
+        assert!((x - want).abs() < tolerance, "{n}: {x} vs {want}");
+    }
+}
