@@ -15,7 +15,7 @@ use sagnac_engine::{CreateCtx, PlanError, StageFactory, StageParams, Table};
 
 use super::rls::factory;
 use crate::kernels::rls::{Rls, RlsScratch};
-use crate::signal::test_stage::{f64_bits, run_stage};
+use crate::signal::test_stage::{f64_bits, run_stage, with_schema};
 
 const STATES: [(&str, &str, f64, f64); 4] = [
     ("dK_z", "ppm", 50.0, 0.0),
@@ -777,16 +777,7 @@ fn the_noise_can_come_from_the_measurement_columns_metadata() {
                 }
             })
             .collect();
-        let schema: SchemaRef = Arc::new(Schema::new(fields));
-        let batches = plain
-            .batches()
-            .iter()
-            .map(|b| {
-                arrow::record_batch::RecordBatch::try_new(schema.clone(), b.columns().to_vec())
-                    .unwrap()
-            })
-            .collect();
-        Table::new(schema, batches).unwrap()
+        with_schema(&plain, Arc::new(Schema::new(fields)))
     };
     let states = "states = [{ name = \"dK_z\", prior = 1e3 }, { name = \"eps_z\", prior = 1e3 }]\n";
     let given = format!(

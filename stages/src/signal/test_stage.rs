@@ -14,6 +14,20 @@ pub fn f64_bits(table: &Table, column: &str) -> Vec<u64> {
         .collect()
 }
 
+/// `table`'s columns under `schema` (same fields; other metadata), as a test makes an input
+/// whose metadata differs from what a stage wrote.
+pub fn with_schema(table: &Table, schema: SchemaRef) -> Table {
+    let batches = table
+        .batches()
+        .iter()
+        .map(|b| {
+            arrow::record_batch::RecordBatch::try_new(schema.clone(), b.columns().to_vec())
+                .expect("same fields")
+        })
+        .collect();
+    Table::new(schema, batches).expect("same fields")
+}
+
 /// Runs a stage from its factory on `inputs`; returns the outputs and the warnings, then the
 /// notes prefixed `note: `.
 pub fn run_stage<P: serde::de::DeserializeOwned + 'static>(

@@ -7,7 +7,7 @@ use super::rate::{RateStep, default_parameters, factory};
 use super::test_support::{least_squares, prepared, truth, truths, with_errors};
 use crate::kernels::simulate::preset;
 use crate::kernels::strapdown::tests::noise_free;
-use crate::signal::test_stage::run_stage;
+use crate::signal::test_stage::{run_stage, with_schema};
 use sagnac_engine::Table;
 
 fn step(s: RateStep, params: &str, input: &Table) -> Result<(Table, Vec<String>), String> {
@@ -38,6 +38,20 @@ fn estimate(s: RateStep, name: &str, known: &[(&str, f64)]) -> Vec<(String, f64)
     let names = default_parameters(s);
     let x = least_squares(&out, axes(s), names);
     names.iter().map(|n| (*n).to_owned()).zip(x).collect()
+}
+
+/// Step 2's noise-free estimates of `names`: the paper's errors, the harmonic nuisances zero
+/// (no azimuth or level error is injected).
+fn assert_step_2_gives_back_the_errors(names: &[&str], x: &[f64]) {
+    for (n, x) in names.iter().zip(x) {
+        let want = if n.starts_with("c1") || n.starts_with("s1") {
+            0.0
+        } else {
+            truth(n)
+        };
+        let tolerance = if want == 0.0 { 1e-4 } else { 1e-3 * want.abs() };
+        assert!((x - want).abs() < tolerance, "{n}: {x} vs {want}");
+    }
 }
 
 #[test]
@@ -163,15 +177,7 @@ fn the_running_sums_give_the_same_errors_and_walk_with_the_arw() {
     );
     let names = default_parameters(RateStep::Two);
     let x = least_squares(&out, axes(RateStep::Two), names);
-    for (n, x) in names.iter().zip(x) {
-        let want = if n.starts_with("c1") || n.starts_with("s1") {
-            0.0
-        } else {
-            truth(n)
-        };
-        let tolerance = if want == 0.0 { 1e-4 } else { 1e-3 * want.abs() };
-        assert!((x - want).abs() < tolerance, "{n}: {x} vs {want}");
-    }
+    assert_step_2_gives_back_the_errors(names, &x);
 }
 
 #[test]
@@ -186,15 +192,7 @@ fn in_rate_the_arw_and_the_quantisation_are_written_for_rls() {
             None => md.remove(PULSE_WEIGHT_KEY),
         };
         let schema = std::sync::Arc::new(input.schema().as_ref().clone().with_metadata(md));
-        let batches = input
-            .batches()
-            .iter()
-            .map(|b| {
-                arrow::record_batch::RecordBatch::try_new(schema.clone(), b.columns().to_vec())
-                    .unwrap()
-            })
-            .collect();
-        Table::new(schema, batches).unwrap()
+        with_schema(&input, schema)
     };
     let md = |out: &Table, key: &str| -> Option<f64> {
         out.schema()
@@ -284,13 +282,5 @@ fn a_block_with_lost_rows_is_left_out_and_the_rest_still_give_the_errors() {
     assert!((1..=3).contains(&gone), "{gone}");
     let names = default_parameters(RateStep::Two);
     let x = least_squares(&out, &["r_x", "r_y"], names);
-    for (n, x) in names.iter().zip(x) {
-        let want = if n.starts_with("c1") || n.starts_with("s1") {
-            0.0
-        } else {
-            truth(n)
-        };
-        let tolerance = if want == 0.0 { 1e-4 } else { 1e-3 * want.abs() };
-        assert!((x - want).abs() < tolerance, "{n}: {x} vs {want}");
-    }
+    assert_step_2_gives_back_the_errors(names, &x);
 }
