@@ -6,6 +6,7 @@ pub mod allan_fit;
 pub mod angle;
 pub mod bartlett;
 pub mod block_mean;
+pub mod coarse_align;
 pub mod delay;
 pub mod fit_quality;
 pub mod gap_fill;

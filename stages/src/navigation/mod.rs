@@ -1,8 +1,11 @@
 //! Navigation from compensated increments: strapdown mechanization (methods.md 3.0, 10.1).
 
+pub mod coarse_align;
 pub mod errors;
 pub mod setup;
 pub mod strapdown;
 
+#[cfg(test)]
+mod coarse_align_tests;
 #[cfg(test)]
 mod strapdown_tests;
