@@ -32,6 +32,7 @@
 pub mod attitude;
 pub mod coning;
 pub mod earth;
+pub mod fine_align;
 pub mod mechanization;
 
 #[cfg(test)]
