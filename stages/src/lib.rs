@@ -38,6 +38,7 @@ pub fn register_all(registry: &mut Registry) -> Result<(), DuplicateStage> {
     registry.register(turntable::compensate::factory())?;
     registry.register(navigation::strapdown::factory())?;
     registry.register(navigation::coarse_align::factory())?;
+    registry.register(navigation::fine_align::factory())?;
     registry.register(navigation::errors::factory())?;
     registry.register(estimation::rls::factory())?;
     registry.register(three_step::velocity::factory(

@@ -2,10 +2,13 @@
 
 pub mod coarse_align;
 pub mod errors;
+pub mod fine_align;
 pub mod setup;
 pub mod strapdown;
 
 #[cfg(test)]
 mod coarse_align_tests;
+#[cfg(test)]
+mod fine_align_tests;
 #[cfg(test)]
 mod strapdown_tests;

@@ -1,0 +1,87 @@
+//! `fine_align` on simulated records whose attitude is known (the turntable's angles give
+//! `C_b^n = R_x(beta) R_z(theta)`, so the base heading is 0).
+
+use super::fine_align::factory;
+use crate::kernels::strapdown::tests::noise_free;
+use crate::signal::test_stage::run_stage;
+use crate::three_step::test_support::prepared;
+
+/// The distance of a heading (deg) from North, in (-180, 180].
+fn off_north(h: f64) -> f64 {
+    let d = h.rem_euclid(360.0);
+    if d > 180.0 { d - 360.0 } else { d }
+}
+
+#[test]
+fn from_a_heading_half_a_degree_off_the_base_heading_comes_back_inside_its_std() {
+    // The alignment preset, every error off, 10 min; the filter starts 0.5 deg off.
+    let input = prepared(&noise_free("alignment", 600.0), true, &[]);
+    let params = "arw_deg_rth = 0.001\ninitial_attitude = { roll_deg = 0.0, pitch_deg = 0.0, heading_deg = 0.5 }";
+    let (out, w) = run_stage(&factory(), params, std::slice::from_ref(&input)).unwrap();
+    let out = &out[0];
+    let base = out.f64_values("base_heading").unwrap();
+    let std = out.f64_values("heading_std").unwrap();
+    let time = out.f64_values("time").unwrap();
+    assert!(w.is_empty(), "{w:?}");
+    assert_eq!(base.len(), 600, "one row a second");
+    assert!((time[0] - 1.0).abs() < 1e-9, "{}", time[0]);
+    // The std only shrinks, from the prior's 1 deg to Eq. 19's at 10 min (0.012 deg).
+    assert!(std.windows(2).all(|w| w[1] <= w[0] + 1e-15));
+    let last = base.len() - 1;
+    eprintln!(
+        "base heading {:.2e} deg at 10 min, std {:.2e} deg",
+        off_north(base[last]),
+        std[last]
+    );
+    assert!(off_north(base[last]).abs() < 3.0 * std[last]);
+    assert!(std[last] < 0.02 && std[last] > 0.005, "{}", std[last]);
+}
+
+#[test]
+fn the_coarse_alignment_hands_over_its_attitude_and_its_time() {
+    let input = prepared(&noise_free("alignment", 300.0), true, &[]);
+    let (coarse, _) = run_stage(
+        &super::coarse_align::factory(),
+        "duration_s = 120.0",
+        std::slice::from_ref(&input),
+    )
+    .unwrap();
+    let (out, _) = run_stage(
+        &factory(),
+        "arw_deg_rth = 0.001",
+        &[input.clone(), coarse[0].clone()],
+    )
+    .unwrap();
+    let time = out[0].f64_values("time").unwrap();
+    let base = out[0].f64_values("base_heading").unwrap();
+    // It starts after the coarse window and holds the coarse heading, exact on these data
+    // but for the inner angle it is read against: sync leaves microseconds of delay, 1e-4 deg
+    // at 60 deg/s (measured: 2e-5 deg at a few rows near reversals, 1e-7 elsewhere).
+    assert!((time[0] - 121.0).abs() < 1e-6, "{}", time[0]);
+    assert!(base.iter().all(|b| off_north(*b).abs() < 1e-4), "{base:?}");
+    // Bad input: neither a coarse input nor an initial attitude, or both.
+    let e = run_stage(
+        &factory(),
+        "arw_deg_rth = 0.001",
+        std::slice::from_ref(&input),
+    )
+    .unwrap_err();
+    assert!(e.contains("no coarse attitude"), "{e}");
+    let e = run_stage(
+        &factory(),
+        "arw_deg_rth = 0.001\ninitial_attitude = { roll_deg = 0.0, pitch_deg = 0.0, heading_deg = 0.0 }",
+        &[input.clone(), coarse[0].clone()],
+    )
+    .unwrap_err();
+    assert!(e.contains("give one"), "{e}");
+    let e = run_stage(
+        &factory(),
+        "arw_deg_rth = -1.0\noutput_rate_hz = 3.0",
+        &[input],
+    )
+    .unwrap_err();
+    assert!(
+        e.contains("arw_deg_rth") && e.contains("output_rate_hz"),
+        "{e}"
+    );
+}
