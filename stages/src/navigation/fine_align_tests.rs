@@ -85,3 +85,66 @@ fn the_coarse_alignment_hands_over_its_attitude_and_its_time() {
         "{e}"
     );
 }
+
+#[test]
+#[ignore = "80 simulated 40-min records: run in release (`cargo test --release -- --ignored`)"]
+fn over_40_seeds_the_heading_after_40_min_is_covered_by_its_std_and_the_std_follows_eq_19() {
+    // The alignment preset with white gyro noise (ARW), the accelerometers' VRW and 1" pulses,
+    // every other error off, at rest (the inner axis still) and turning (+-20 revolutions at
+    // 60 deg/s): coarse alignment over 120 s, then the filter to 40 min. The base heading's
+    // error against its std, and the std against N / (W_ie cos L sqrt(T)).
+    use crate::kernels::simulate::geometry::EARTH_RATE_RAD_S;
+    let n_arw = 0.001;
+    for turning in [false, true] {
+        let (mut inside, mut z2, mut ratio) = (0u32, 0.0, 0.0);
+        let seeds = 40u32;
+        for seed in 0..seeds {
+            let mut p = noise_free("alignment", 2405.0);
+            p.seed = 500 + u64::from(seed);
+            p.arw_deg_rth = Some([n_arw; 3]);
+            p.pulse_weight_arcsec = [1.0; 3];
+            p.acc_vrw_ug_rthz = 5.0;
+            if !turning {
+                p.inner_schedule = Vec::new();
+                p.inner_rate_deg_s = 0.0;
+            }
+            // At rest the table's delay is unobservable and does not matter: no sync.
+            let input = prepared(&p, turning, &[]);
+            let (coarse, _) = run_stage(
+                &super::coarse_align::factory(),
+                "duration_s = 120.0",
+                std::slice::from_ref(&input),
+            )
+            .unwrap();
+            let (out, _) = run_stage(
+                &factory(),
+                &format!("arw_deg_rth = {n_arw}"),
+                &[input, coarse[0].clone()],
+            )
+            .unwrap();
+            let base = out[0].f64_values("base_heading").unwrap();
+            let std = out[0].f64_values("heading_std").unwrap();
+            let time = out[0].f64_values("time").unwrap();
+            let last = base.len() - 1;
+            let z = off_north(base[last]) / std[last];
+            z2 += z * z;
+            inside += u32::from(z.abs() <= 3.0);
+            let t_h = (time[last] - 120.0) / 3600.0;
+            // N (deg/sqrt(h)) / (W_ie (deg/h) cos L sqrt(T (h))) is in rad.
+            let formula = (n_arw
+                / (EARTH_RATE_RAD_S.to_degrees()
+                    * 3600.0
+                    * 39.98f64.to_radians().cos()
+                    * t_h.sqrt()))
+            .to_degrees();
+            ratio += std[last] / formula / f64::from(seeds);
+        }
+        let rms_z = (z2 / f64::from(seeds)).sqrt();
+        eprintln!(
+            "{}: inside 3 std in {inside} of {seeds}, rms z {rms_z:.2}, std / formula {ratio:.3}",
+            if turning { "turning" } else { "at rest" }
+        );
+        assert!(f64::from(inside) >= 0.95 * f64::from(seeds), "{inside}");
+        assert!((ratio - 1.0).abs() < 0.15, "{ratio}");
+    }
+}
