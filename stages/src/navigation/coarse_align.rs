@@ -46,42 +46,18 @@ pub fn factory() -> TypedFactory<CoarseAlignParams> {
     let doc = StageDoc {
         kind: "coarse_align".into(),
         summary: "Coarse alignment under arbitrary rotation and no linear motion (methods.md 10.2, PSINS aligni0): the gyros' attitude from the start's body frame, the specific force integrated there against gravity's integral in the inertial frame of the start's local level frame, matched at the middle and the end of the window (two vectors). One row: the attitude C_b^n at the window's end as roll, pitch, heading (deg), and how far the integrated specific force departs from gravity's (a moving record, or accelerometers not compensated, is a warning).".into(),
-        params: vec![
-            ParamDoc::optional(
-                "columns",
-                "[string]",
-                "[\"dtheta_x\", \"dtheta_y\", \"dtheta_z\"]",
-                "the compensated b-frame angle increments (after `compensate`)",
-            ),
-            ParamDoc::optional(
-                "acc_columns",
-                "[string]",
-                "[\"dv_x\", \"dv_y\", \"dv_z\"]",
-                "the b-frame velocity increments",
-            ),
-            ParamDoc::optional("time", "string", "\"time\"", "the time column"),
-            ParamDoc::optional(
-                "latitude_deg",
-                "float",
-                "file metadata `latitude_deg`",
-                "site latitude",
-            )
-            .unit("deg"),
-            ParamDoc::optional(
-                "height_m",
-                "float",
-                "file metadata `height_m`, else 0 with a warning",
-                "site height, for gravity",
-            )
-            .unit("m"),
+        params: [
+            setup::increment_param_docs(),
+            vec![
             ParamDoc::optional(
                 "duration_s",
                 "float",
                 "the whole record",
                 "align over the first this many seconds (methods.md 10.2: 60-120 s)",
             )
-            .unit("s"),
-        ],
+            .unit("s")],
+        ]
+        .concat(),
         inputs: vec![PortDoc::new(
             "in",
             "a compensated recording at rest (turning allowed): b-frame increments, time; schema metadata `sample_rate_hz`",
@@ -95,25 +71,9 @@ pub fn factory() -> TypedFactory<CoarseAlignParams> {
     };
     TypedFactory::new(doc, |p: CoarseAlignParams, _ctx: &CreateCtx| {
         let mut errors = Vec::new();
-        if p.columns.len() != 3 {
-            errors.push(ParamError::new(
-                "columns",
-                "needs the three gyro increment columns",
-            ));
-        }
-        if p.acc_columns.len() != 3 {
-            errors.push(ParamError::new(
-                "acc_columns",
-                "needs the three velocity increment columns",
-            ));
-        }
+        setup::check_increment_params(&p.columns, &p.acc_columns, p.latitude_deg, &mut errors);
         if p.duration_s.is_some_and(|d| !(d.is_finite() && d > 0.0)) {
             errors.push(ParamError::new("duration_s", "must be positive"));
-        }
-        if let Some(l) = p.latitude_deg
-            && !(l > -90.0 && l < 90.0)
-        {
-            errors.push(ParamError::new("latitude_deg", "must be in (-90, 90)"));
         }
         if !errors.is_empty() {
             return Err(errors);

@@ -89,12 +89,9 @@ pub fn factory() -> TypedFactory<FineAlignParams> {
     let doc = StageDoc {
         kind: "fine_align".into(),
         summary: "Fine alignment of a recording at rest, turning allowed (methods.md 10.3, PSINS alignvn): static mechanization from a coarse attitude, a Kalman filter on the attitude errors phi and the velocity errors with the zero-velocity measurement, phi and dv fed back after every filter step. The heading of the body and of the turntable's base (the body heading plus the inner angle, which turns the body about z_b: R_z(theta)), with the filter's std of the heading, against time. The coarse attitude is the second input (a `coarse_align` result; the filter starts after its time) or `initial_attitude`.".into(),
-        params: vec![
-            ParamDoc::optional("columns", "[string]", "[\"dtheta_x\", \"dtheta_y\", \"dtheta_z\"]", "the compensated b-frame angle increments"),
-            ParamDoc::optional("acc_columns", "[string]", "[\"dv_x\", \"dv_y\", \"dv_z\"]", "the b-frame velocity increments"),
-            ParamDoc::optional("time", "string", "\"time\"", "the time column"),
-            ParamDoc::optional("latitude_deg", "float", "file metadata `latitude_deg`", "site latitude").unit("deg"),
-            ParamDoc::optional("height_m", "float", "file metadata `height_m`, else 0 with a warning", "site height").unit("m"),
+        params: [
+            setup::increment_param_docs(),
+            vec![
             ParamDoc::required("arw_deg_rth", "float", "the gyros' angle random walk per axis (process noise of phi); from `arw_rate_biased.toml`").unit("deg/sqrt(h)"),
             ParamDoc::optional("vrw_ug_rthz", "float", "5", "the accelerometers' velocity random walk").unit("ug/sqrt(Hz)"),
             ParamDoc::optional("velocity_noise_m_s", "float", "0.001", "std of the zero-velocity measurement (methods.md 10.3: 0.001-0.01)").unit("m/s"),
@@ -103,7 +100,9 @@ pub fn factory() -> TypedFactory<FineAlignParams> {
             ParamDoc::optional("initial_attitude", "{ roll_deg, pitch_deg, heading_deg }", "the second input", "the coarse attitude at the record's start, without a second input").unit("deg"),
             ParamDoc::optional("initial_std", "{ level_deg, heading_deg }", "{ level_deg = 0.1, heading_deg = 1 }", "prior std of the coarse attitude's errors").unit("deg"),
             ParamDoc::optional("inner_angle", "string", "`table_angle` if present, else `inner_angle`", "the inner angle for the base heading"),
-        ],
+            ],
+        ]
+        .concat(),
         inputs: vec![
             PortDoc::new("in", "a compensated recording at rest: b-frame increments, time, the inner angle; schema metadata `sample_rate_hz`"),
             PortDoc::new("coarse", "optional: a `coarse_align` result (`time`, `roll`, `pitch`, `heading`)"),
@@ -117,6 +116,7 @@ pub fn factory() -> TypedFactory<FineAlignParams> {
     };
     TypedFactory::new(doc, |p: FineAlignParams, _ctx: &CreateCtx| {
         let mut errors = Vec::new();
+        setup::check_increment_params(&p.columns, &p.acc_columns, p.latitude_deg, &mut errors);
         let positive = |x: f64| x.is_finite() && x > 0.0;
         if !(p.arw_deg_rth.is_finite() && p.arw_deg_rth >= 0.0) {
             errors.push(ParamError::new(
@@ -148,11 +148,6 @@ pub fn factory() -> TypedFactory<FineAlignParams> {
                 "output_rate_hz",
                 "the filter rate must be a whole multiple of it",
             ));
-        }
-        if let Some(l) = p.latitude_deg
-            && !(l > -90.0 && l < 90.0)
-        {
-            errors.push(ParamError::new("latitude_deg", "must be in (-90, 90)"));
         }
         if !errors.is_empty() {
             return Err(errors);

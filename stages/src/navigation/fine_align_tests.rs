@@ -76,12 +76,12 @@ fn the_coarse_alignment_hands_over_its_attitude_and_its_time() {
     assert!(e.contains("give one"), "{e}");
     let e = run_stage(
         &factory(),
-        "arw_deg_rth = -1.0\noutput_rate_hz = 3.0",
+        "arw_deg_rth = -1.0\noutput_rate_hz = 3.0\ncolumns = [\"a\", \"b\"]",
         &[input],
     )
     .unwrap_err();
     assert!(
-        e.contains("arw_deg_rth") && e.contains("output_rate_hz"),
+        e.contains("arw_deg_rth") && e.contains("output_rate_hz") && e.contains("columns"),
         "{e}"
     );
 }

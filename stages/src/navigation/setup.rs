@@ -6,7 +6,7 @@ use std::f64::consts::PI;
 
 use arrow::datatypes::{DataType, Schema};
 use sagnac_engine::schema::{require_column, sample_rate};
-use sagnac_engine::{ExecCtx, PlanError, StageError, Table};
+use sagnac_engine::{ExecCtx, ParamDoc, ParamError, PlanError, StageError, Table};
 use serde::Deserialize;
 
 use crate::columns::unit_in;
@@ -49,6 +49,66 @@ pub struct EulerDeg {
     pub roll_deg: f64,
     pub pitch_deg: f64,
     pub heading_deg: f64,
+}
+
+/// The docs of the params the alignment stages share with the navigation: the increment
+/// columns, the time and the site.
+pub fn increment_param_docs() -> Vec<ParamDoc> {
+    vec![
+        ParamDoc::optional(
+            "columns",
+            "[string]",
+            "[\"dtheta_x\", \"dtheta_y\", \"dtheta_z\"]",
+            "the compensated b-frame angle increments (after `compensate`)",
+        ),
+        ParamDoc::optional(
+            "acc_columns",
+            "[string]",
+            "[\"dv_x\", \"dv_y\", \"dv_z\"]",
+            "the b-frame velocity increments",
+        ),
+        ParamDoc::optional("time", "string", "\"time\"", "the time column"),
+        ParamDoc::optional(
+            "latitude_deg",
+            "float",
+            "file metadata `latitude_deg`",
+            "site latitude",
+        )
+        .unit("deg"),
+        ParamDoc::optional(
+            "height_m",
+            "float",
+            "file metadata `height_m`, else 0 with a warning",
+            "site height, for gravity",
+        )
+        .unit("m"),
+    ]
+}
+
+/// The checks of those params that need no schema, pushed to `errors`.
+pub fn check_increment_params(
+    columns: &[String],
+    acc_columns: &[String],
+    latitude_deg: Option<f64>,
+    errors: &mut Vec<ParamError>,
+) {
+    if columns.len() != 3 {
+        errors.push(ParamError::new(
+            "columns",
+            "needs the three gyro increment columns",
+        ));
+    }
+    if acc_columns.len() != 3 {
+        errors.push(ParamError::new(
+            "acc_columns",
+            "needs the three velocity increment columns",
+        ));
+    }
+    if let Some(l) = latitude_deg
+        && !(l > -90.0 && l < 90.0)
+    {
+        errors.push(ParamError::new("latitude_deg", "must be in (-90, 90)"));
+    }
 }
 
 /// Param defaults the navigation and calibration stages share: `compensate`'s output columns.

@@ -97,18 +97,7 @@ pub fn factory() -> TypedFactory<StrapdownParams> {
     };
     TypedFactory::new(doc, |p: StrapdownParams, _ctx: &CreateCtx| {
         let mut errors = Vec::new();
-        if p.columns.len() != 3 {
-            errors.push(ParamError::new(
-                "columns",
-                "needs the three gyro increment columns",
-            ));
-        }
-        if p.acc_columns.len() != 3 {
-            errors.push(ParamError::new(
-                "acc_columns",
-                "needs the three velocity increment columns",
-            ));
-        }
+        setup::check_increment_params(&p.columns, &p.acc_columns, p.latitude_deg, &mut errors);
         let mode = match p.mode.as_str() {
             "static" => Some(NavMode::Static),
             "free" => Some(NavMode::Free),
@@ -131,11 +120,6 @@ pub fn factory() -> TypedFactory<StrapdownParams> {
                 None
             }
         };
-        if let Some(l) = p.latitude_deg
-            && !(l > -90.0 && l < 90.0)
-        {
-            errors.push(ParamError::new("latitude_deg", "must be in (-90, 90)"));
-        }
         for (name, v) in [("longitude_deg", p.longitude_deg), ("height_m", p.height_m)] {
             if v.is_some_and(|x| !x.is_finite()) {
                 errors.push(ParamError::new(name, "must be finite"));
