@@ -160,9 +160,6 @@ pub struct RateRegressors {
     pub regressors: Vec<[Vec<f64>; 3]>,
     /// Mean table rates of each block, `(theta, beta)`, rad/s.
     pub rates: Vec<[f64; 2]>,
-    /// How much each rate changed across the block: the second half's mean rate minus the
-    /// first half's, rad/s (a spin-up, a reversal or a stop shows here).
-    pub rate_changes: Vec<[f64; 2]>,
 }
 
 /// The residuals of the compensated increments `dtheta` (rad per row) against the table's
@@ -202,17 +199,17 @@ pub fn rate_regressors(
     let mut sum_h: [Vec<f64>; 3] = std::array::from_fn(|_| vec![0.0; m]);
     let mut count = 0usize;
     let mut last_row = 0;
-    // The angles (theta, beta) at the block's start, middle and end, and the grid rows
-    // between them, for the block's rates and their change.
-    let mut marks = [[0.0; 2]; 3];
-    let mut mark_rows = [0usize; 3];
+    // The angles (theta, beta) at the block's start and end, and their grid rows, for the
+    // block's rates.
+    let mut marks = [[0.0; 2]; 2];
+    let mut mark_rows = [0usize; 2];
     let flush = |out: &mut RateRegressors,
                  sum_r: &mut [f64; 3],
                  sum_h: &mut [Vec<f64>; 3],
                  count: &mut usize,
                  row: usize,
-                 marks: &[[f64; 2]; 3],
-                 mark_rows: &[usize; 3]| {
+                 marks: &[[f64; 2]; 2],
+                 mark_rows: &[usize; 2]| {
         if *count > 0 {
             let scale = 1.0 / (*count as f64 * dt);
             out.rows.push(row);
@@ -221,11 +218,9 @@ pub fn rate_regressors(
             out.regressors.push(std::array::from_fn(|i| {
                 sum_h[i].iter().map(|x| x * scale).collect()
             }));
-            let span = |a: usize, b: usize| (mark_rows[b] - mark_rows[a]).max(1) as f64 * dt;
-            let rate = |i: usize, a: usize, b: usize| (marks[b][i] - marks[a][i]) / span(a, b);
-            out.rates.push([rate(0, 0, 2), rate(1, 0, 2)]);
-            out.rate_changes
-                .push([rate(0, 1, 2) - rate(0, 0, 1), rate(1, 1, 2) - rate(1, 0, 1)]);
+            let span = (mark_rows[1] - mark_rows[0]).max(1) as f64 * dt;
+            let rate = |i: usize| (marks[1][i] - marks[0][i]) / span;
+            out.rates.push([rate(0), rate(1)]);
         }
         *sum_r = [0.0; 3];
         for h in sum_h.iter_mut() {
@@ -252,15 +247,9 @@ pub fn rate_regressors(
             if count == 0 {
                 marks[0] = [t_prev, b_prev];
                 mark_rows[0] = grid[k];
-                marks[1] = [theta[k], beta[k]];
-                mark_rows[1] = grid[k] + 1;
             }
-            if grid[k] % block < block / 2 {
-                marks[1] = [theta[k], beta[k]];
-                mark_rows[1] = grid[k] + 1;
-            }
-            marks[2] = [theta[k], beta[k]];
-            mark_rows[2] = grid[k] + 1;
+            marks[1] = [theta[k], beta[k]];
+            mark_rows[1] = grid[k] + 1;
             let w = kinematic_increment([t_prev, theta[k]], [b_prev, beta[k]], dt, earth_rate);
             let tm = 0.5 * (t_prev + theta[k]);
             let bd = beta[k] - b_prev;
@@ -397,10 +386,9 @@ mod tests {
         );
         assert_eq!(r.rows.len(), 100);
         assert!(r.counts.iter().all(|&c| c == 200));
-        // Constant rates: the block rates are the table's, and they do not change.
-        for (rate, change) in r.rates.iter().zip(&r.rate_changes) {
+        // Constant rates: the block rates are the table's.
+        for rate in &r.rates {
             assert!((rate[0] - w1).abs() < 1e-12 && (rate[1] - w2).abs() < 1e-12);
-            assert!(change[0].abs() < 1e-12 && change[1].abs() < 1e-12);
         }
         // Rows lost: the row after each gap is left out of its block, and the rest still obey
         // the model; a block cut by the record's end is not returned.

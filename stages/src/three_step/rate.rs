@@ -30,7 +30,7 @@ use super::motion::{
     INNER_TURN_DEG, LOCKED_DEG, OUTER_TURN_DEG, first_departure, turn_deg, unwrapped_angle,
 };
 use super::parameter_list;
-use crate::columns::unit_in;
+use crate::columns::{PerColumn, unit_in};
 use crate::estimation::rls::{DIFFERENCED_NOISE_KEY, NOISE_KEY, RANDOM_WALK_KEY};
 use crate::kernels::gap_fill::grid_map;
 use crate::kernels::rate_regressors::{
@@ -456,6 +456,7 @@ impl RateStepStage {
 
     /// The noise of a block mean in rate, deg/h, from the ARW and the quantisation: the white
     /// part and the std of the error at each block end (`None` without a known pulse weight).
+    /// `None` in angle mode or without `arw_deg_rth`.
     fn rate_noise(&self, input: &Schema) -> Option<(f64, Option<f64>)> {
         let n = self.p.arw_deg_rth.filter(|_| !self.p.angle)?;
         // N deg/sqrt(h) over a block of T s: 60 N / sqrt(T) deg/h.
@@ -464,25 +465,18 @@ impl RateStepStage {
         // each block end; a b-frame axis is a unit combination of the three counters, so the
         // largest weight bounds it (exact for equal weights). The encoders' error adds the same
         // way (exactly on z, as a bound on x and y). arcsec over the block in s is deg/h.
-        let w = pulse_weights(input)?.into_iter().fold(0.0f64, f64::max);
         let e = self.p.encoder_resolution_deg.unwrap_or(0.0) * 3600.0;
-        Some((
-            white,
-            Some((w * w + e * e).sqrt() / 12f64.sqrt() / self.p.block_s),
-        ))
-        .map(|(a, b)| (a, b.filter(|b| *b > 0.0)))
+        let ends = pulse_weights(input)
+            .map(|w| w.into_iter().fold(0.0f64, f64::max))
+            .map(|w| (w * w + e * e).sqrt() / 12f64.sqrt() / self.p.block_s);
+        Some((white, ends))
     }
 
     fn schema(&self, input: &Schema) -> SchemaRef {
         let measured = if self.p.angle { "arcsec" } else { "deg/h" };
         let mut fields: Vec<Field> = vec![field("time", DataType::Float64, Some("s"))];
-        let rate_noise = self.rate_noise(input).or_else(|| {
-            // No pulse weight: the white part only (the plan warns).
-            self.p
-                .arw_deg_rth
-                .filter(|_| !self.p.angle)
-                .map(|n| (60.0 * n / self.p.block_s.sqrt(), None))
-        });
+        // Without a pulse weight, the white part only (the plan warns).
+        let rate_noise = self.rate_noise(input);
         for axis in axes(self.step, &self.params) {
             let f = field(axis, DataType::Float64, Some(measured));
             let mut md = f.metadata().clone();
@@ -579,7 +573,7 @@ impl Stage for RateStepStage {
         for w in layout.warnings {
             plan = plan.warn(w);
         }
-        if self.p.arw_deg_rth.is_some() && !self.p.angle && self.rate_noise(&inputs[0]).is_none() {
+        if matches!(self.rate_noise(&inputs[0]), Some((_, None))) {
             plan = plan.warn(format!(
                 "the input has no pulse weight (file metadata `{PULSE_WEIGHT_KEY}`): the noise written for `rls` is the angle random walk alone, without the counters' quantisation, which at 1\" pulses is most of a short block's noise; `rls`'s noise_scale will show it"
             ));
@@ -768,20 +762,19 @@ impl Stage for RateStepStage {
     }
 }
 
-/// The file's pulse weights, arcsec (one or three values of the schema metadata).
+/// The file's pulse weights, arcsec (one or three values of the schema metadata, read as
+/// `scale` reads them).
 fn pulse_weights(schema: &Schema) -> Option<Vec<f64>> {
-    let text = schema.metadata().get(PULSE_WEIGHT_KEY)?;
-    let w: Vec<f64> = text
-        .split(',')
-        .map(|v| v.trim().parse::<f64>())
-        .collect::<Result<_, _>>()
-        .ok()?;
-    (!w.is_empty() && w.iter().all(|x| x.is_finite() && *x > 0.0)).then_some(w)
+    let w = match PerColumn::parse_text(schema.metadata().get(PULSE_WEIGHT_KEY)?)? {
+        PerColumn::One(w) => vec![w],
+        PerColumn::Each(w) => w,
+    };
+    w.iter().all(|x| x.is_finite() && *x > 0.0).then_some(w)
 }
 
 /// The mean rate of `angle` over the `half` rows after `centre` minus that over the `half` rows
 /// before it, per s of `time`; `None` where the record ends within the window.
-fn rate_change(angle: &[f64], time: &[f64], centre: usize, half: usize) -> Option<f64> {
+pub(super) fn rate_change(angle: &[f64], time: &[f64], centre: usize, half: usize) -> Option<f64> {
     let (lo, hi) = (centre.checked_sub(half)?, centre + half);
     if hi >= angle.len() {
         return None;

@@ -284,3 +284,29 @@ fn a_block_with_lost_rows_is_left_out_and_the_rest_still_give_the_errors() {
     let x = least_squares(&out, &["r_x", "r_y"], names);
     assert_step_2_gives_back_the_errors(names, &x);
 }
+
+#[test]
+fn the_steadiness_test_sees_a_rate_step_and_not_a_constant_rate() {
+    use super::rate::rate_change;
+    // 200 Hz, 60 deg/s, then 66 deg/s from row 1000: the window's halves' rates.
+    let dt = 0.005;
+    let time: Vec<f64> = (0..2000).map(|k| f64::from(k) * dt).collect();
+    let (w1, w2) = (60f64.to_radians(), 66f64.to_radians());
+    let angle: Vec<f64> = time
+        .iter()
+        .map(|&t| {
+            if t <= 5.0 {
+                w1 * t
+            } else {
+                w1 * 5.0 + w2 * (t - 5.0)
+            }
+        })
+        .collect();
+    let constant = rate_change(&angle, &time, 400, 100).unwrap();
+    assert!(constant.abs() < 1e-9, "{constant}");
+    let step = rate_change(&angle, &time, 1000, 100).unwrap();
+    assert!((step - (w2 - w1)).abs() < 1e-9, "{step}");
+    // Where the record ends inside the window there is no verdict.
+    assert!(rate_change(&angle, &time, 50, 100).is_none());
+    assert!(rate_change(&angle, &time, 1950, 100).is_none());
+}
