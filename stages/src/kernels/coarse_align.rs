@@ -52,22 +52,7 @@ pub fn inertial_velocity(latitude_rad: f64, gravity: f64, t: f64) -> Vec3 {
 /// Earth axis.
 pub fn local_to_inertial(latitude_rad: f64, t: f64) -> Mat3 {
     let u = [0.0, latitude_rad.cos(), latitude_rad.sin()];
-    let (s, c) = (EARTH_RATE_RAD_S * t).sin_cos();
-    std::array::from_fn(|i| {
-        std::array::from_fn(|j| {
-            let delta = if i == j { 1.0 } else { 0.0 };
-            let skew = match (i, j) {
-                (0, 1) => -u[2],
-                (0, 2) => u[1],
-                (1, 0) => u[2],
-                (1, 2) => -u[0],
-                (2, 0) => -u[1],
-                (2, 1) => u[0],
-                _ => 0.0,
-            };
-            c * delta + s * skew + (1.0 - c) * u[i] * u[j]
-        })
-    })
+    quat_to_dcm(rotvec_to_quat(scale(u, EARTH_RATE_RAD_S * t)))
 }
 
 /// The rotation `C` with `C from[0] || to[0]` that turns the plane of `from` onto that of `to`

@@ -6,7 +6,7 @@ use std::sync::Arc;
 
 use arrow::array::{ArrayRef, Float64Array};
 use arrow::datatypes::{DataType, Schema, SchemaRef};
-use sagnac_engine::schema::{field, sample_rate};
+use sagnac_engine::schema::{field, sample_rate, with_fields};
 use sagnac_engine::{
     CreateCtx, ExecCtx, Needs, ParamDoc, ParamError, PlanError, PortDoc, Stage, StageDoc,
     StageError, StagePlan, Table, TypedFactory,
@@ -123,7 +123,8 @@ impl CoarseAlign {
 
     fn schema(input: &Schema) -> SchemaRef {
         let f = |n: &str, u: &str| field(n, DataType::Float64, Some(u));
-        Arc::new(Schema::new_with_metadata(
+        with_fields(
+            input,
             vec![
                 f("time", "s"),
                 f("roll", "deg"),
@@ -132,8 +133,7 @@ impl CoarseAlign {
                 f("duration", "s"),
                 f("specific_force_excess", "m/s^2"),
             ],
-            input.metadata().clone(),
-        ))
+        )
     }
 }
 

@@ -6,7 +6,7 @@ use std::sync::Arc;
 
 use arrow::array::{ArrayRef, Float64Array};
 use arrow::datatypes::{DataType, Schema, SchemaRef};
-use sagnac_engine::schema::{field, require_column};
+use sagnac_engine::schema::{field, require_column, with_fields};
 use sagnac_engine::{
     CreateCtx, ExecCtx, Needs, ParamDoc, ParamError, PlanError, PortDoc, Stage, StageDoc,
     StageError, StagePlan, Table, TypedFactory,
@@ -241,7 +241,8 @@ impl FineAlign {
 
     fn schema(input: &Schema) -> SchemaRef {
         let f = |n: &str, u: &str| field(n, DataType::Float64, Some(u));
-        Arc::new(Schema::new_with_metadata(
+        with_fields(
+            input,
             vec![
                 f("time", "s"),
                 f("heading", "deg"),
@@ -250,8 +251,7 @@ impl FineAlign {
                 f("roll", "deg"),
                 f("pitch", "deg"),
             ],
-            input.metadata().clone(),
-        ))
+        )
     }
 }
 

@@ -5,11 +5,27 @@ use super::fine_align::factory;
 use crate::kernels::strapdown::tests::noise_free;
 use crate::signal::test_stage::run_stage;
 use crate::three_step::test_support::prepared;
+use sagnac_engine::Table;
 
 /// The distance of a heading (deg) from North, in (-180, 180].
 fn off_north(h: f64) -> f64 {
     let d = h.rem_euclid(360.0);
     if d > 180.0 { d - 360.0 } else { d }
+}
+
+/// `coarse_align` over the first 120 s of `input`, then `fine_align` from its result: the
+/// coarse row and the filter's output.
+fn coarse_then_fine(input: &Table, fine_params: &str) -> (Table, Table) {
+    let (mut coarse, _) = run_stage(
+        &super::coarse_align::factory(),
+        "duration_s = 120.0",
+        std::slice::from_ref(input),
+    )
+    .unwrap();
+    let coarse = coarse.remove(0);
+    let (mut out, _) =
+        run_stage(&factory(), fine_params, &[input.clone(), coarse.clone()]).unwrap();
+    (coarse, out.remove(0))
 }
 
 #[test]
@@ -40,20 +56,9 @@ fn from_a_heading_half_a_degree_off_the_base_heading_comes_back_inside_its_std()
 #[test]
 fn the_coarse_alignment_hands_over_its_attitude_and_its_time() {
     let input = prepared(&noise_free("alignment", 300.0), true, &[]);
-    let (coarse, _) = run_stage(
-        &super::coarse_align::factory(),
-        "duration_s = 120.0",
-        std::slice::from_ref(&input),
-    )
-    .unwrap();
-    let (out, _) = run_stage(
-        &factory(),
-        "arw_deg_rth = 0.001",
-        &[input.clone(), coarse[0].clone()],
-    )
-    .unwrap();
-    let time = out[0].f64_values("time").unwrap();
-    let base = out[0].f64_values("base_heading").unwrap();
+    let (coarse, out) = coarse_then_fine(&input, "arw_deg_rth = 0.001");
+    let time = out.f64_values("time").unwrap();
+    let base = out.f64_values("base_heading").unwrap();
     // It starts after the coarse window and holds the coarse heading, exact on these data
     // but for the inner angle it is read against: sync leaves microseconds of delay, 1e-4 deg
     // at 60 deg/s (measured: 2e-5 deg at a few rows near reversals, 1e-7 elsewhere).
@@ -70,7 +75,7 @@ fn the_coarse_alignment_hands_over_its_attitude_and_its_time() {
     let e = run_stage(
         &factory(),
         "arw_deg_rth = 0.001\ninitial_attitude = { roll_deg = 0.0, pitch_deg = 0.0, heading_deg = 0.0 }",
-        &[input.clone(), coarse[0].clone()],
+        &[input.clone(), coarse],
     )
     .unwrap_err();
     assert!(e.contains("give one"), "{e}");
@@ -110,21 +115,10 @@ fn over_40_seeds_the_heading_after_40_min_is_covered_by_its_std_and_the_std_foll
             }
             // At rest the table's delay is unobservable and does not matter: no sync.
             let input = prepared(&p, turning, &[]);
-            let (coarse, _) = run_stage(
-                &super::coarse_align::factory(),
-                "duration_s = 120.0",
-                std::slice::from_ref(&input),
-            )
-            .unwrap();
-            let (out, _) = run_stage(
-                &factory(),
-                &format!("arw_deg_rth = {n_arw}"),
-                &[input, coarse[0].clone()],
-            )
-            .unwrap();
-            let base = out[0].f64_values("base_heading").unwrap();
-            let std = out[0].f64_values("heading_std").unwrap();
-            let time = out[0].f64_values("time").unwrap();
+            let (_, out) = coarse_then_fine(&input, &format!("arw_deg_rth = {n_arw}"));
+            let base = out.f64_values("base_heading").unwrap();
+            let std = out.f64_values("heading_std").unwrap();
+            let time = out.f64_values("time").unwrap();
             let last = base.len() - 1;
             let z = off_north(base[last]) / std[last];
             z2 += z * z;

@@ -16,7 +16,9 @@
 
 use nalgebra::{SMatrix, SVector};
 
-use super::attitude::{Mat3, Vec3, dcm_to_quat, quat_mul, quat_to_dcm, rotvec_to_quat};
+use super::attitude::{
+    Mat3, Vec3, add, dcm_to_quat, quat_mul, quat_rotate, quat_to_dcm, rotvec_to_quat,
+};
 use super::coning::two_sample;
 use super::mechanization::{Mechanization, NavMode, NavState};
 
@@ -60,7 +62,7 @@ pub struct FineAlignOutput {
 
 /// `[a x]`.
 fn skew(a: Vec3) -> SMatrix<f64, 3, 3> {
-    SMatrix::<f64, 3, 3>::new(0.0, -a[2], a[1], a[2], 0.0, -a[0], -a[1], a[0], 0.0)
+    SVector::<f64, 3>::from(a).cross_matrix()
 }
 
 /// Runs the filter over the increments from the attitude `c0` (at rest, zero velocity).
@@ -130,10 +132,7 @@ pub fn fine_align(
             [dv[0][k + 1], dv[1][k + 1], dv[2][k + 1]],
         ];
         let (phi, dv_sf) = two_sample(&th, &v);
-        let c = quat_to_dcm(mech.state.q_bn);
-        for i in 0..3 {
-            dv_n_sum[i] += (0..3).map(|j| c[i][j] * dv_sf[j]).sum::<f64>();
-        }
+        dv_n_sum = add(dv_n_sum, quat_rotate(mech.state.q_bn, dv_sf));
         mech.update(phi, dv_sf, 2.0 * cfg.dt);
         k += 2;
         updates += 1;
@@ -187,7 +186,7 @@ mod tests {
     use super::super::earth::normal_gravity;
     use super::*;
     use crate::kernels::simulate::geometry::{DEG, DEG_PER_RTH, EARTH_RATE_RAD_S, MICRO_G};
-    use crate::kernels::strapdown::attitude::{attitude_error, dcm_from_euler, quat_rotate};
+    use crate::kernels::strapdown::attitude::{attitude_error, dcm_from_euler};
 
     const LAT: f64 = 39.98;
 
@@ -220,6 +219,25 @@ mod tests {
         )
     }
 
+    /// The filter over three-column increments.
+    fn run(
+        cfg: &FineAlignConfig,
+        start: &Mat3,
+        th: &[Vec<f64>; 3],
+        dv: &[Vec<f64>; 3],
+    ) -> FineAlignOutput {
+        let mut out = FineAlignOutput::default();
+        fine_align(
+            cfg,
+            start,
+            [&th[0], &th[1], &th[2]],
+            [&dv[0], &dv[1], &dv[2]],
+            &mut out,
+        )
+        .unwrap();
+        out
+    }
+
     #[test]
     fn a_heading_error_is_taken_out_and_the_std_follows_eq_19() {
         // A body at rest, the filter started 0.5 deg off in heading and 0.05 deg in level:
@@ -230,15 +248,7 @@ mod tests {
         let cfg = config(0.001);
         let rows = 2400 * 200;
         let (th, dv) = at_rest(&truth, rows, cfg.dt);
-        let mut out = FineAlignOutput::default();
-        fine_align(
-            &cfg,
-            &start,
-            [&th[0], &th[1], &th[2]],
-            [&dv[0], &dv[1], &dv[2]],
-            &mut out,
-        )
-        .unwrap();
+        let out = run(&cfg, &start, &th, &dv);
         let last = out.c_b_n.len() - 1;
         let e = attitude_error(out.c_b_n.last().unwrap(), &truth);
         let std = out.heading_std_rad[last];
@@ -282,15 +292,7 @@ mod tests {
             };
             let th: [Vec<f64>; 3] = std::array::from_fn(|i| noisy(&th0[i], sa));
             let dv: [Vec<f64>; 3] = std::array::from_fn(|i| noisy(&dv0[i], sv));
-            let mut out = FineAlignOutput::default();
-            fine_align(
-                &cfg,
-                &start,
-                [&th[0], &th[1], &th[2]],
-                [&dv[0], &dv[1], &dv[2]],
-                &mut out,
-            )
-            .unwrap();
+            let out = run(&cfg, &start, &th, &dv);
             let e = attitude_error(out.c_b_n.last().unwrap(), &truth)[2];
             let z = e / out.heading_std_rad.last().unwrap();
             z2 += z * z;
