@@ -21,6 +21,7 @@ use sagnac_engine::Registry;
 #[global_allocator]
 static ALLOCATOR: sagnac_engine::memory::ReusingAllocator = sagnac_engine::memory::ReusingAllocator;
 use sagnac_engine::diagnostic::{Diagnostic, did_you_mean};
+use sagnac_engine::fan_in_run::validate_fan_in;
 use sagnac_engine::runner::{RunFailure, RunRequest, prepare, run};
 
 /// Exit code of a run that failed.
@@ -51,7 +52,8 @@ enum Command {
     Run {
         /// The pipeline file (TOML).
         pipeline: PathBuf,
-        /// An input recording; repeat it or give a glob to run the pipeline once per file.
+        /// An input recording; repeat it or give a glob to run the pipeline once per file (or,
+        /// for a pipeline with `[fan_in]`, its per-file stages once per file and the rest once).
         #[arg(long = "input", short = 'i')]
         inputs: Vec<String>,
         /// Set a pipeline variable: `--set name=value` (fills `${name}`).
@@ -341,6 +343,37 @@ fn cmd_validate(
         }
         sets.retain(|(k, _)| k != "input");
         sets.push(("input".into(), i.display().to_string()));
+    }
+    let fan_in = sagnac_engine::config::load_pipeline(
+        pipeline,
+        &sets,
+        sagnac_engine::config::UnsetVars::Keep,
+    )
+    .is_ok_and(|c| c.fan_in.is_some());
+    if fan_in {
+        return match validate_fan_in(pipeline, &sets, input, registry) {
+            Ok(parts) => {
+                for (k, planned) in parts.iter().enumerate() {
+                    for w in &planned.warnings {
+                        eprintln!("warning: {w}");
+                    }
+                    outln!(
+                        "{}",
+                        if k == 0 {
+                            "per input file ([fan_in] per_file):"
+                        } else {
+                            "once over all input files, per-file outputs gathered:"
+                        }
+                    );
+                    report::print_plan(planned);
+                }
+                ExitCode::SUCCESS
+            }
+            Err(d) => {
+                eprintln!("{d}");
+                ExitCode::from(EXIT_INVALID)
+            }
+        };
     }
     match prepare(pipeline, &sets, registry, input.is_none()) {
         Ok(planned) => {

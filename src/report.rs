@@ -6,7 +6,7 @@ use arrow::util::display::{ArrayFormatter, FormatOptions};
 use sagnac_engine::Table;
 use sagnac_engine::plan::PlannedPipeline;
 use sagnac_engine::registry::{Registry, StageDoc};
-use sagnac_engine::runner::RunReport;
+use sagnac_engine::runner::{FileOutcome, RunReport};
 use sagnac_engine::schema::{sample_rate, unit_of};
 
 /// Tables with at most this many rows are printed; larger ones are only named.
@@ -124,7 +124,7 @@ pub fn print_table(name: &str, table: &Table) {
 
 /// The text report of a run.
 pub fn print_text(report: &RunReport) {
-    let batch = report.files.len() > 1;
+    let batch = report.files.len() > 1 || report.gathered.is_some();
     for f in &report.files {
         if batch {
             let name = f
@@ -147,23 +147,32 @@ pub fn print_text(report: &RunReport) {
                 }
             }
         }
-        for n in &f.notes {
-            eprintln!("note: {n}");
-        }
-        for w in &f.warnings {
-            eprintln!("warning: {w}");
-        }
-        if let Ok(results) = &f.outcome {
-            for (name, table) in results {
-                if table.num_rows() <= PRINT_MAX_ROWS {
-                    print_table(name, table);
-                } else {
-                    outln!("{name}: {} rows (in {name}.parquet)\n", table.num_rows());
-                }
+        print_outcome(f);
+    }
+    if let Some(g) = &report.gathered {
+        outln!("== over all input files");
+        print_outcome(g);
+    }
+    outln!("results in {}", report.out_dir.display());
+}
+
+/// Notes, warnings and the small result tables of one run.
+fn print_outcome(f: &FileOutcome) {
+    for n in &f.notes {
+        eprintln!("note: {n}");
+    }
+    for w in &f.warnings {
+        eprintln!("warning: {w}");
+    }
+    if let Ok(results) = &f.outcome {
+        for (name, table) in results {
+            if table.num_rows() <= PRINT_MAX_ROWS {
+                print_table(name, table);
+            } else {
+                outln!("{name}: {} rows (in {name}.parquet)\n", table.num_rows());
             }
         }
     }
-    outln!("results in {}", report.out_dir.display());
 }
 
 /// What `validate` prints: each stage with its output columns.

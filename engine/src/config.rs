@@ -12,6 +12,7 @@ use toml::Spanned;
 use toml::de::{DeTable, DeValue};
 
 use crate::diagnostic::{Diagnostic, Diagnostics, SourceFile, did_you_mean};
+use crate::fan_in::{FanIn, OnFailure};
 use crate::repeat::{self, Carry, MAX_TIMES, Pass, RepeatGroup};
 
 /// The newest pipeline file version this engine reads.
@@ -134,6 +135,8 @@ pub struct PipelineConfig {
     pub plugins: Vec<(PathBuf, Range<usize>)>,
     /// Variables referenced but given no value (only when unset variables are allowed).
     pub unset_vars: Vec<String>,
+    /// `[fan_in]`: stages run once per input file, the rest once over all of them.
+    pub fan_in: Option<FanIn>,
 }
 
 impl PipelineConfig {
@@ -177,7 +180,9 @@ const TOP_KEYS: &[&str] = &[
     "results",
     "plugins",
     "repeat",
+    "fan_in",
 ];
+const FAN_IN_KEYS: &[&str] = &["per_file", "source_column", "on_failure", "agree"];
 const REPEAT_KEYS: &[&str] = &["times", "stages", "carry"];
 const STAGE_KEYS: &[&str] = &["type", "inputs", "params"];
 const SETTINGS_KEYS: &[&str] = &["threads", "batch_rows"];
@@ -319,6 +324,7 @@ pub fn parse_pipeline(
         .get("plugins")
         .map(|r| p.plugins(r))
         .unwrap_or_default();
+    let fan_in = root.get("fan_in").and_then(|f| p.fan_in(f));
 
     if p.errors.is_empty() {
         Ok(PipelineConfig {
@@ -329,6 +335,7 @@ pub fn parse_pipeline(
             keep,
             plugins,
             unset_vars: p.unset_seen,
+            fan_in,
         })
     } else {
         Err(Diagnostics(p.errors))
@@ -738,6 +745,90 @@ impl Parser<'_> {
             }
         }
         out
+    }
+
+    /// `[fan_in]` (see [`crate::fan_in`]); what it names is checked against the stages later.
+    fn fan_in(&mut self, v: &Spanned<DeValue<'_>>) -> Option<FanIn> {
+        let DeValue::Table(t) = v.get_ref() else {
+            self.errors
+                .push(Diagnostic::new("`fan_in` must be a table").at(self.source, v.span()));
+            return None;
+        };
+        let mut fan_in = FanIn {
+            span: v.span(),
+            per_file: Vec::new(),
+            source_column: "source".to_owned(),
+            on_failure: OnFailure::Stop,
+            agree: Vec::new(),
+        };
+        let mut has_per_file = false;
+        for (k, val) in t {
+            let key = k.get_ref().as_ref();
+            if !FAN_IN_KEYS.contains(&key) {
+                self.unknown_key(k, FAN_IN_KEYS, "key in `[fan_in]`");
+                continue;
+            }
+            let Some(value) = self.substituted(val) else {
+                continue;
+            };
+            let strings = |value: &toml::Value| -> Option<Vec<String>> {
+                value
+                    .as_array()?
+                    .iter()
+                    .map(|x| x.as_str().map(str::to_owned))
+                    .collect()
+            };
+            let item_spans = |val: &Spanned<DeValue<'_>>| -> Vec<Range<usize>> {
+                match val.get_ref() {
+                    DeValue::Array(items) => items.iter().map(Spanned::span).collect(),
+                    _ => Vec::new(),
+                }
+            };
+            match key {
+                "per_file" | "agree" => {
+                    let Some(list) = strings(&value) else {
+                        self.errors.push(
+                            Diagnostic::new(format!("`{key}` must be an array of strings"))
+                                .at(self.source, val.span()),
+                        );
+                        continue;
+                    };
+                    let mut spans = item_spans(val);
+                    spans.resize(list.len(), val.span());
+                    let named = list.into_iter().zip(spans).collect();
+                    if key == "per_file" {
+                        has_per_file = true;
+                        fan_in.per_file = named;
+                    } else {
+                        fan_in.agree = named;
+                    }
+                }
+                "source_column" => match value.as_str() {
+                    Some(s) if !s.is_empty() => s.clone_into(&mut fan_in.source_column),
+                    _ => self.errors.push(
+                        Diagnostic::new("`source_column` must be a non-empty string")
+                            .at(self.source, val.span()),
+                    ),
+                },
+                _ => match value.as_str() {
+                    Some("stop") => fan_in.on_failure = OnFailure::Stop,
+                    Some("continue") => fan_in.on_failure = OnFailure::Continue,
+                    _ => self.errors.push(
+                        Diagnostic::new("`on_failure` must be \"stop\" or \"continue\"")
+                            .at(self.source, val.span())
+                            .label("\"stop\": a failed file stops the run; \"continue\": the others go on"),
+                    ),
+                },
+            }
+        }
+        if !has_per_file {
+            self.errors.push(
+                Diagnostic::new("`[fan_in]` has no `per_file`")
+                    .at(self.source, v.span())
+                    .note("`per_file = [\"read\", ...]` names the stages run once per input file"),
+            );
+        }
+        Some(fan_in)
     }
 
     /// A value without substitution (for `[vars]`).

@@ -1,7 +1,9 @@
 //! One pipeline over zero, one or many input files: load, plan, execute, write results.
 //!
 //! With several inputs the pipeline runs once per file, files in parallel on the same pool;
-//! a failing file is reported and the others still complete.
+//! a failing file is reported and the others still complete. A pipeline with `[fan_in]` runs
+//! its per-file stages once per file and the rest once over all of them
+//! ([`crate::fan_in`], [`run_fan_in`]).
 
 use std::path::{Path, PathBuf};
 use std::sync::{Mutex, PoisonError};
@@ -12,6 +14,7 @@ use serde_json::{Map, Value, json};
 use crate::config::{PipelineConfig, UnsetVars, load_pipeline};
 use crate::diagnostic::Diagnostics;
 use crate::exec::{Progress, RunOutput, execute_into};
+use crate::fan_in_run::run_fan_in;
 use crate::output::{StagingDir, write_json, write_results};
 use crate::plan::{PlannedPipeline, plan_pipeline};
 use crate::plugin::with_pipeline_plugins;
@@ -63,7 +66,10 @@ pub struct FileOutcome {
 #[derive(Debug)]
 pub struct RunReport {
     pub summary: Value,
+    /// Per input file. In a fan-in run their results are empty: they are in `gathered`.
     pub files: Vec<FileOutcome>,
+    /// A fan-in run's results over all files, with the gathering stages' warnings and notes.
+    pub gathered: Option<FileOutcome>,
     pub out_dir: PathBuf,
 }
 
@@ -73,7 +79,7 @@ impl RunReport {
     }
 }
 
-fn sets_for(req: &RunRequest, input: Option<&Path>) -> Vec<(String, String)> {
+pub(crate) fn sets_for(req: &RunRequest, input: Option<&Path>) -> Vec<(String, String)> {
     let mut sets = req.sets.clone();
     if let Some(i) = input {
         sets.retain(|(k, _)| k != "input");
@@ -103,7 +109,7 @@ pub fn prepare(
     plan_pipeline(config, &registry, &ctx)
 }
 
-fn thread_pool(threads: usize) -> Result<rayon::ThreadPool, RunFailure> {
+pub(crate) fn thread_pool(threads: usize) -> Result<rayon::ThreadPool, RunFailure> {
     rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .thread_name(|i| format!("sagnac-{i}"))
@@ -117,9 +123,14 @@ pub fn run(
     registry: &Registry,
     progress: &dyn Progress,
 ) -> Result<RunReport, RunFailure> {
+    let first = req.inputs.first().map(PathBuf::as_path);
+    if load_pipeline(&req.pipeline, &sets_for(req, first), UnsetVars::Error)
+        .is_ok_and(|c| c.fan_in.is_some())
+    {
+        return run_fan_in(req, registry, progress);
+    }
     // Plan the first (or only) file up front: a pipeline that is invalid for reasons that do
     // not depend on the data fails the whole command with exit code 2.
-    let first = req.inputs.first().map(PathBuf::as_path);
     let planned = prepare(&req.pipeline, &sets_for(req, first), registry, false);
     let threads = req.threads.unwrap_or(match &planned {
         Ok(p) => p.config.settings.threads,
@@ -155,6 +166,7 @@ pub fn run(
         return Ok(RunReport {
             summary,
             files,
+            gathered: None,
             out_dir,
         });
     }
@@ -248,19 +260,20 @@ pub fn run(
     Ok(RunReport {
         summary,
         files,
+        gathered: None,
         out_dir,
     })
 }
 
 /// Forwards a run's progress and keeps what its stages said before it failed: in a batch
 /// every file reports its own, next to its error.
-struct FailureRecorder<'a> {
+pub(crate) struct FailureRecorder<'a> {
     inner: &'a dyn Progress,
     said: Mutex<(Vec<String>, Vec<String>)>,
 }
 
 impl<'a> FailureRecorder<'a> {
-    fn new(inner: &'a dyn Progress) -> Self {
+    pub(crate) fn new(inner: &'a dyn Progress) -> Self {
         Self {
             inner,
             said: Mutex::new((Vec::new(), Vec::new())),
@@ -268,7 +281,7 @@ impl<'a> FailureRecorder<'a> {
     }
 
     /// The warnings and notes of a failed run (empty if it did not fail in a stage).
-    fn take(&self) -> (Vec<String>, Vec<String>) {
+    pub(crate) fn take(&self) -> (Vec<String>, Vec<String>) {
         std::mem::take(&mut *self.said.lock().unwrap_or_else(PoisonError::into_inner))
     }
 }
@@ -289,7 +302,7 @@ impl Progress for FailureRecorder<'_> {
     }
 }
 
-fn run_planned(
+pub(crate) fn run_planned(
     planned: &PlannedPipeline,
     inputs: &[PathBuf],
     dir: &Path,
@@ -313,7 +326,7 @@ fn run_planned(
 }
 
 /// Result directory names for a batch: the file stems, made unique.
-fn batch_dir_names(inputs: &[PathBuf]) -> Vec<String> {
+pub(crate) fn batch_dir_names(inputs: &[PathBuf]) -> Vec<String> {
     let mut names: Vec<String> = Vec::with_capacity(inputs.len());
     for p in inputs {
         let stem = p

@@ -10,6 +10,7 @@ mod cli_run;
 mod cli_validate;
 mod common;
 mod compare_modes;
+mod fan_in;
 mod navigate;
 mod navigation_check;
 mod plot;
