@@ -87,6 +87,9 @@ pub fn two_vector(to: [Vec3; 2], from: [Vec3; 2]) -> Option<Mat3> {
 pub struct Alignment {
     /// `C_b^n` at the end of the last increment.
     pub c_b_n: Mat3,
+    /// `C_b^n` at the start of the first increment: the same solution without the gyros'
+    /// attitude over the window, which starts there as the identity.
+    pub c_b_n_start: Mat3,
     /// The time the increments span, s.
     pub duration_s: f64,
     /// `|V_ib0(T)| - |V_i0(T)|`, m/s: zero at rest, since a rotation keeps lengths; motion or
@@ -135,9 +138,11 @@ pub fn align_i0(
     let c_ib0_i0 = two_vector(to, from)?;
     let c_n_i0 = local_to_inertial(latitude_rad, t);
     let c_b_n = mat_mul(&transpose(&c_n_i0), &mat_mul(&c_ib0_i0, &quat_to_dcm(q)));
+    let c_b_n_start = mat_mul(&transpose(&local_to_inertial(latitude_rad, 0.0)), &c_ib0_i0);
     let norm = |v: Vec3| dot(v, v).sqrt();
     Some(Alignment {
         c_b_n,
+        c_b_n_start,
         duration_s: t,
         excess_m_s: norm(from[1]) - norm(to[1]),
     })

@@ -40,6 +40,20 @@ pub struct CoarseAlignParams {
     pub height_m: Option<f64>,
     #[serde(default)]
     pub duration_s: Option<f64>,
+    #[serde(default)]
+    pub at: AttitudeAt,
+}
+
+/// Which end of the window the attitude is given at.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AttitudeAt {
+    /// The window's last row: a fine alignment goes on from there.
+    #[default]
+    End,
+    /// Before the window's first row: a fine alignment then uses the whole record, the
+    /// window included, so its alignment time is the time since the record's start.
+    Start,
 }
 
 pub fn factory() -> TypedFactory<CoarseAlignParams> {
@@ -55,7 +69,13 @@ pub fn factory() -> TypedFactory<CoarseAlignParams> {
                 "the whole record",
                 "align over the first this many seconds (methods.md 10.2: 60-120 s)",
             )
-            .unit("s")],
+            .unit("s"),
+            ParamDoc::optional(
+                "at",
+                "\"end\" | \"start\"",
+                "\"end\"",
+                "give the attitude at the window's last row (`time` is that row's), or before its first row (`time` one sample before the first row's): a `fine_align` fed this result starts after `time`, so with \"start\" its alignment time counts from the record's start",
+            )],
         ]
         .concat(),
         inputs: vec![PortDoc::new(
@@ -192,8 +212,18 @@ impl Stage for CoarseAlign {
                 a.duration_s
             ));
         }
-        let (roll, pitch, heading) = euler_from_dcm(&a.c_b_n);
-        let end = loaded.recorded_times(&[loaded.grid_time[rows - 1]], layout.fs)[0];
+        let (c_b_n, end) = match self.p.at {
+            AttitudeAt::End => (
+                a.c_b_n,
+                loaded.recorded_times(&[loaded.grid_time[rows - 1]], layout.fs)[0],
+            ),
+            // A row holds the increments since the row before it.
+            AttitudeAt::Start => (
+                a.c_b_n_start,
+                loaded.recorded_times(&[loaded.grid_time[0]], layout.fs)[0] - dt,
+            ),
+        };
+        let (roll, pitch, heading) = euler_from_dcm(&c_b_n);
         let col = |v: f64| -> ArrayRef { Arc::new(Float64Array::from(vec![v])) };
         let arrays = vec![
             col(end),

@@ -73,3 +73,42 @@ fn a_record_that_is_too_short_or_moves_is_said_so() {
         "{w:?}"
     );
 }
+
+#[test]
+fn at_start_gives_the_attitude_before_the_first_row() {
+    let p = noise_free("alignment", 130.0);
+    let input = prepared(&p, true, &[]);
+    let (out, _) = run_stage(
+        &factory(),
+        "duration_s = 120.0\nat = \"start\"",
+        std::slice::from_ref(&input),
+    )
+    .unwrap();
+    let get = |c: &str| out[0].f64_values(c).unwrap()[0];
+    let time = input.f64_values("time").unwrap();
+    let dt = time[1] - time[0];
+    assert!(
+        (get("time") - (time[0] - dt)).abs() < 1e-9,
+        "{}",
+        get("time")
+    );
+    let got = dcm_from_euler(
+        get("roll").to_radians(),
+        get("pitch").to_radians(),
+        get("heading").to_radians(),
+    );
+    // The table's angles one sample before the first row, extrapolated.
+    let back = |c: &str| {
+        let a = input.f64_values(c).unwrap();
+        (2.0 * a[0] - a[1]).to_radians()
+    };
+    let truth = mat_mul(
+        &rot_x(back("outer_table_angle")),
+        &rot_z(back("table_angle")),
+    );
+    let e = attitude_error(&got, &truth);
+    assert!(e.iter().all(|x| x.abs() < 1e-5), "{e:?}");
+    // Refused words are a parameter error.
+    let e = run_stage(&factory(), "at = \"middle\"", std::slice::from_ref(&input)).unwrap_err();
+    assert!(e.contains("at"), "{e}");
+}

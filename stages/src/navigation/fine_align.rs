@@ -110,7 +110,7 @@ pub fn factory() -> TypedFactory<FineAlignParams> {
         optional_inputs: 1,
         outputs: vec![PortDoc::new(
             "main",
-            "`time` (s), `heading`, `base_heading`, `heading_std`, `roll`, `pitch` (deg; headings clockwise from North in [0, 360))",
+            "`time` (s), `elapsed` (s: the data the filter has used, from the coarse attitude's time on: the alignment time), `heading`, `base_heading`, `heading_std`, `roll`, `pitch` (deg; headings clockwise from North in [0, 360))",
         )],
         example: "[stages.fine]\ntype = \"fine_align\"\ninputs = [\"comp\", \"coarse\"]\nparams = { arw_deg_rth = 0.0003 }\n".into(),
     };
@@ -245,6 +245,7 @@ impl FineAlign {
             input,
             vec![
                 f("time", "s"),
+                f("elapsed", "s"),
                 f("heading", "deg"),
                 f("base_heading", "deg"),
                 f("heading_std", "deg"),
@@ -361,12 +362,13 @@ impl Stage for FineAlign {
             inner_at[g] = inner[k] * inner_to_deg;
         }
         let wrap = |d: f64| d.rem_euclid(360.0);
-        let (mut time, mut heading, mut base, mut std, mut roll, mut pitch) =
-            (vec![], vec![], vec![], vec![], vec![], vec![]);
+        let (mut time, mut elapsed, mut heading, mut base, mut std, mut roll, mut pitch) =
+            (vec![], vec![], vec![], vec![], vec![], vec![], vec![]);
         for (j, &consumed) in out.rows.iter().enumerate() {
             let g = start + consumed - 1;
             let (r, pt, h) = euler_from_dcm(&out.c_b_n[j]);
             time.push(loaded.grid_time[g]);
+            elapsed.push(consumed as f64 * dt);
             heading.push(wrap(h.to_degrees()));
             base.push(wrap(h.to_degrees() + inner_at[g]));
             std.push(out.heading_std_rad[j].to_degrees());
@@ -377,6 +379,7 @@ impl Stage for FineAlign {
         let col = |v: Vec<f64>| -> ArrayRef { Arc::new(Float64Array::from(v)) };
         let arrays = vec![
             col(time),
+            col(elapsed),
             col(heading),
             col(base),
             col(std),

@@ -64,6 +64,34 @@ fn the_coarse_alignment_hands_over_its_attitude_and_its_time() {
     // at 60 deg/s (measured: 2e-5 deg at a few rows near reversals, 1e-7 elsewhere).
     assert!((time[0] - 121.0).abs() < 1e-6, "{}", time[0]);
     assert!(base.iter().all(|b| off_north(*b).abs() < 1e-4), "{base:?}");
+    let elapsed = out.f64_values("elapsed").unwrap();
+    assert!((elapsed[0] - 1.0).abs() < 1e-9, "{}", elapsed[0]);
+    // With the coarse attitude at the window's start, the filter uses the whole record: its
+    // alignment time is the time since the record's start.
+    let (mut start, _) = run_stage(
+        &super::coarse_align::factory(),
+        "duration_s = 120.0\nat = \"start\"",
+        std::slice::from_ref(&input),
+    )
+    .unwrap();
+    let (mut out, _) = run_stage(
+        &factory(),
+        "arw_deg_rth = 0.001",
+        &[input.clone(), start.remove(0)],
+    )
+    .unwrap();
+    let out = out.remove(0);
+    let time = out.f64_values("time").unwrap();
+    let elapsed = out.f64_values("elapsed").unwrap();
+    let first = input.f64_values("time").unwrap()[0];
+    assert!((elapsed[0] - 1.0).abs() < 1e-9, "{}", elapsed[0]);
+    assert!(
+        (time[0] - (first + 1.0 - 1.0 / 200.0)).abs() < 1e-6,
+        "{}",
+        time[0]
+    );
+    let base = out.f64_values("base_heading").unwrap();
+    assert!(base.iter().all(|b| off_north(*b).abs() < 1e-4), "{base:?}");
     // Bad input: neither a coarse input nor an initial attitude, or both.
     let e = run_stage(
         &factory(),
