@@ -380,7 +380,7 @@ fn inspect_and_sync_decide_alike() {
                 "changes too little"
             };
             assert!(reason.contains(why), "{file}: {reason}");
-            assert_eq!(d["source"], "given", "{file}: {d}");
+            assert_eq!(d["applied_from"], "given", "{file}: {d}");
         }
     }
 }

@@ -155,7 +155,7 @@ pub fn factory() -> TypedFactory<SyncParams> {
         optional_inputs: 0,
         outputs: vec![
             PortDoc::new("main", "the input unchanged plus `table_angle` (Float64, deg): unwrapped and compensated, theta_T(t + delay) by interpolation"),
-            PortDoc::new("delay", "one row: `delay_s, delay_std_s` (s; null when not estimated), `observable`, `applied_delay_s` (s), `source` (estimated | fixed | given), `residual_rms` (arcsec), `rate_change_deg_s, rate_noise_deg_s` (deg/s), `delay_std_iid_s` (s, the iid standard error, too small for these residuals: a diagnostic), `kappa_ppm`, `bias_deg_h` (of a global fit with the delay fixed) with their standard errors `kappa_std_ppm`, `bias_std_deg_h` and `kappa_bias_correlation` (at constant rate they are nearly collinear, the correlation near -1: only `kappa * rate + bias` is well determined; at one exact rate kappa is held at 0, its std and the correlation are null and bias is the combination), `rows, gaps, downweighted`"),
+            PortDoc::new("delay", "one row: `delay_s, delay_std_s` (s; null when not estimated), `observable`, `applied_delay_s` (s), `applied_from` (estimated | fixed | given: where `applied_delay_s` came from), `residual_rms` (arcsec), `rate_change_deg_s, rate_noise_deg_s` (deg/s), `delay_std_iid_s` (s, the iid standard error, too small for these residuals: a diagnostic), `kappa_ppm`, `bias_deg_h` (of a global fit with the delay fixed) with their standard errors `kappa_std_ppm`, `bias_std_deg_h` and `kappa_bias_correlation` (at constant rate they are nearly collinear, the correlation near -1: only `kappa * rate + bias` is well determined; at one exact rate kappa is held at 0, its std and the correlation are null and bias is the combination), `rows, gaps, downweighted`"),
             PortDoc::new("difference", "for a plot, about 10 Hz: `time` (s), `before`, `after` (arcsec): the angle difference gyro - table with the fitted scale and bias terms and the mean removed, before and after compensation"),
         ],
         example: "[stages.sync]\ntype = \"sync\"\ninputs = [\"rate\"]\nparams = { columns = [\"gyro_x\", \"gyro_y\", \"gyro_z\"], angle = \"inner_angle\" }\n".into(),
@@ -309,7 +309,7 @@ fn delay_schema() -> SchemaRef {
         nullable("delay_std_s", DataType::Float64, Some("s")),
         Field::new("observable", DataType::Boolean, false),
         field("applied_delay_s", DataType::Float64, Some("s")),
-        Field::new("source", DataType::Utf8, false),
+        Field::new("applied_from", DataType::Utf8, false),
         field("residual_rms", DataType::Float64, Some("arcsec")),
         field("rate_change_deg_s", DataType::Float64, Some("deg/s")),
         field("rate_noise_deg_s", DataType::Float64, Some("deg/s")),
@@ -949,7 +949,7 @@ mod tests {
     }
 
     fn source(t: &Table) -> String {
-        let col = t.column("source").unwrap();
+        let col = t.column("applied_from").unwrap();
         col.as_any()
             .downcast_ref::<StringArray>()
             .unwrap()
@@ -1239,7 +1239,7 @@ mod tests {
         let delay = &out[1];
         assert_eq!(value(delay, "delay_s"), None);
         assert_eq!(value(delay, "applied_delay_s"), Some(0.0015));
-        let src = delay.column("source").unwrap();
+        let src = delay.column("applied_from").unwrap();
         assert_eq!(
             src.as_any().downcast_ref::<StringArray>().unwrap().value(0),
             "fixed"
