@@ -24,6 +24,7 @@ use sagnac_engine::registry::DuplicateStage;
 /// Registers every built-in stage.
 pub fn register_all(registry: &mut Registry) -> Result<(), DuplicateStage> {
     registry.register(io::read::factory())?;
+    registry.register(io::read_table::factory())?;
     registry.register(io::write::factory())?;
     registry.register(io::simulate::factory())?;
     registry.register(signal::scale::factory())?;

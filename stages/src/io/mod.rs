@@ -3,6 +3,7 @@
 pub(crate) mod common;
 mod parquet_columns;
 pub mod read;
+pub mod read_table;
 pub mod recording;
 pub mod simulate;
 #[cfg(test)]

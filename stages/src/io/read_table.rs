@@ -1,0 +1,175 @@
+//! `read_table`: a result table sagnac wrote (any Parquet file of a few columns), read whole,
+//! as it is, so that a later pipeline can set the results of earlier runs side by side (the
+//! fits of two modes' runs, a calibration against another). Unlike `read`, there is no time
+//! column, sample rate or recording format to check: the columns, their units and the schema
+//! metadata are the file's.
+
+use std::fs::File;
+use std::path::{Path, PathBuf};
+
+use arrow::datatypes::SchemaRef;
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use sagnac_engine::{
+    CreateCtx, ExecCtx, ParamDoc, ParamError, PlanError, PortDoc, Stage, StageDoc, StageError,
+    StagePlan, Table, TypedFactory,
+};
+use serde::Deserialize;
+
+/// Rows read at most: a result table, not a recording (`read` is for those).
+const MAX_ROWS: i64 = 10_000_000;
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ReadTableParams {
+    pub path: String,
+}
+
+#[derive(Debug)]
+struct ReadTable {
+    path: PathBuf,
+}
+
+pub fn factory() -> TypedFactory<ReadTableParams> {
+    let doc = StageDoc {
+        kind: "read_table".into(),
+        summary: "Reads a result table sagnac wrote (a Parquet file of a run's results directory, e.g. `out/alignment_fit.parquet`) whole and as it is: its columns, units and metadata. Planning opens only the footer. For recordings use `read`.".into(),
+        params: vec![ParamDoc::required(
+            "path",
+            "string",
+            "the Parquet file (relative to the working directory)",
+        )],
+        inputs: vec![],
+        optional_inputs: 0,
+        outputs: vec![PortDoc::new("main", "the table")],
+        example: "[stages.fit_rb]\ntype = \"read_table\"\nparams = { path = \"${rate_biased}\" }\n"
+            .into(),
+    };
+    TypedFactory::new(doc, |p: ReadTableParams, _: &CreateCtx| {
+        if p.path.trim().is_empty() {
+            return Err(vec![ParamError::new("path", "must not be empty")]);
+        }
+        Ok(Box::new(ReadTable {
+            path: PathBuf::from(p.path),
+        }) as Box<dyn Stage>)
+    })
+}
+
+impl ReadTable {
+    fn builder(&self) -> Result<ParquetRecordBatchReaderBuilder<File>, String> {
+        let shown = self.path.display();
+        let file = File::open(&self.path).map_err(|e| format!("cannot open {shown}: {e}"))?;
+        ParquetRecordBatchReaderBuilder::try_new(file)
+            .map_err(|e| format!("{shown} is not a readable Parquet file: {e}"))
+    }
+}
+
+fn read_whole(
+    path: &Path,
+    builder: ParquetRecordBatchReaderBuilder<File>,
+) -> Result<Table, String> {
+    let schema = builder.schema().clone();
+    let reader = builder.build().map_err(|e| e.to_string())?;
+    let batches = reader
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| format!("{}: {e}", path.display()))?;
+    Table::new(schema, batches).map_err(|e| e.to_string())
+}
+
+impl Stage for ReadTable {
+    fn plan(&self, _inputs: &[SchemaRef]) -> Result<StagePlan, PlanError> {
+        let builder = self
+            .builder()
+            .map_err(|m| PlanError::invalid(m).at_param(Some("path")))?;
+        let rows = builder.metadata().file_metadata().num_rows();
+        if rows > MAX_ROWS {
+            return Err(PlanError::invalid(format!(
+                "{} has {rows} rows: `read_table` is for result tables; read a recording with `read`",
+                self.path.display()
+            ))
+            .at_param(Some("path")));
+        }
+        Ok(StagePlan::new(vec![builder.schema().clone()]))
+    }
+
+    fn run(&self, _inputs: &[Table], _ctx: &ExecCtx) -> Result<Vec<Table>, StageError> {
+        let builder = self.builder().map_err(StageError::data)?;
+        Ok(vec![
+            read_whole(&self.path, builder).map_err(StageError::data)?,
+        ])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+
+    use arrow::array::{ArrayRef, Float64Array, StringArray};
+    use arrow::datatypes::{DataType, Field, Schema};
+
+    use super::*;
+    use crate::signal::test_stage::run_stage;
+
+    #[test]
+    fn a_written_result_comes_back_as_it_was() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("fit.parquet");
+        let schema = Arc::new(Schema::new_with_metadata(
+            vec![
+                Field::new("form", DataType::Utf8, false),
+                sagnac_engine::schema::field("N", DataType::Float64, Some("deg/sqrt(h)")),
+            ],
+            [("latitude_deg".to_owned(), "40".to_owned())]
+                .into_iter()
+                .collect::<std::collections::HashMap<_, _>>(),
+        ));
+        let cols: Vec<ArrayRef> = vec![
+            Arc::new(StringArray::from(vec!["additive", "rss"])),
+            Arc::new(Float64Array::from(vec![0.001, 0.0011])),
+        ];
+        let table = Table::from_columns(schema.clone(), &cols, 1024).unwrap();
+        sagnac_engine::output::write_parquet(&path, &table).unwrap();
+        let (out, w) = run_stage(
+            &factory(),
+            &format!("path = {:?}", path.display().to_string()),
+            &[],
+        )
+        .unwrap();
+        assert!(w.is_empty(), "{w:?}");
+        assert_eq!(out[0].num_rows(), 2);
+        assert_eq!(out[0].f64_values("N").unwrap(), [0.001, 0.0011]);
+        let got = out[0].schema();
+        assert_eq!(
+            sagnac_engine::schema::unit_of(got.field(1)),
+            Some("deg/sqrt(h)")
+        );
+        assert_eq!(
+            got.metadata().get("latitude_deg").map(String::as_str),
+            Some("40")
+        );
+    }
+
+    #[test]
+    fn a_missing_or_foreign_file_is_an_error_naming_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let missing = dir.path().join("nope.parquet");
+        let e = run_stage(
+            &factory(),
+            &format!("path = {:?}", missing.display().to_string()),
+            &[],
+        )
+        .unwrap_err();
+        assert!(
+            e.contains("nope.parquet") && e.contains("cannot open"),
+            "{e}"
+        );
+        let text = dir.path().join("text.parquet");
+        std::fs::write(&text, "not parquet").unwrap();
+        let e = run_stage(
+            &factory(),
+            &format!("path = {:?}", text.display().to_string()),
+            &[],
+        )
+        .unwrap_err();
+        assert!(e.contains("not a readable Parquet file"), "{e}");
+    }
+}
