@@ -41,7 +41,9 @@ pub fn register_all(registry: &mut Registry) -> Result<(), DuplicateStage> {
     registry.register(navigation::coarse_align::factory())?;
     registry.register(navigation::fine_align::factory())?;
     registry.register(navigation::errors::factory())?;
+    registry.register(navigation::alignment_fit::factory())?;
     registry.register(estimation::rls::factory())?;
+    registry.register(estimation::spread::factory())?;
     registry.register(three_step::velocity::factory(
         three_step::velocity::Step::One,
     ))?;

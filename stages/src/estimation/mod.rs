@@ -2,6 +2,7 @@
 //! recursive least squares (methods.md 3.0).
 
 pub mod rls;
+pub mod spread;
 
 #[cfg(test)]
 mod rls_tests;

@@ -1,6 +1,7 @@
 //! Pure numeric functions on slices: no Arrow, no I/O. Each is tested against a slow, obvious
 //! oracle on seeded inputs and, where one exists, against published reference results.
 
+pub mod alignment_fit;
 pub mod allan;
 pub mod allan_fit;
 pub mod angle;
@@ -28,6 +29,7 @@ pub mod schedule;
 pub mod sensitivity;
 pub mod simulate;
 pub mod spectrum;
+pub mod spread;
 pub mod steady;
 pub mod strapdown;
 pub mod stretch;
