@@ -6,8 +6,16 @@
 //!
 //! The spreads at different T come from the same runs and are strongly correlated, so no
 //! formula for independent points gives an honest uncertainty; the bootstrap resamples whole
-//! runs (every T from the same resampled runs) and refits. Over many simulated sets of 15
-//! runs its mean `N_std` matches the set-to-set scatter of N (tests of the kernel).
+//! runs (every T from the same resampled runs) and refits. Over 1000 simulated sets of 15
+//! runs its mean `N_std` is 0.84 to 0.91 of the set-to-set scatter of N
+//! (`alignment_fit_tests`): a bootstrap over so few runs is somewhat short, since it sees
+//! their plug-in spread and their sample fourth moment.
+//!
+//! What one set of 15 runs at T = 12 to 40 min can tell (same study, `sigma_0 = 0`): the
+//! one-term N is within 2 % of the truth on average (the -1.8 % of a 15-run sample std) with
+//! 15 % scatter; the additive N is 19 % low with 27 % scatter and the RSS N 12 % low with
+//! 22 %, since `1/sqrt(T)` spans a factor 1.83 only and N and `sigma_0` are nearly
+//! confounded. The stage warns when that shows in the bootstrap.
 
 use std::sync::Arc;
 
@@ -349,7 +357,7 @@ impl Stage for AlignmentFit {
             }
             if f.sigma0_bound {
                 ctx.warn(format!(
-                    "the {} fit held sigma_0 at 0 (its free value is negative): it is the one-term fit in effect",
+                    "the {} fit held sigma_0 at 0 (its free value is negative): it is a one-term fit in effect",
                     form.name()
                 ));
             }

@@ -130,12 +130,17 @@ fn check_monte_carlo(sets: usize, reps: usize, seed: u64) {
 
 #[test]
 fn over_many_sets_the_bootstrap_n_std_matches_the_scatter_of_n() {
-    check_monte_carlo(60, 300, 101);
+    check_monte_carlo(200, 500, 101);
 }
 
-/// The study (CI runs ignored tests in release): 1000 sets with 2000-replicate bootstraps.
-/// methods.md 8's independent Monte Carlo: additive -20 % +- 27 %, rss -16 % +- 22 %,
-/// `one_term` -2 % +- 15.5 %.
+/// The study (CI runs ignored tests in release; 5 s): 1000 sets with 2000-replicate
+/// bootstraps. methods.md 8's independent Monte Carlo (1e5 sets): additive -20 % +- 27 %,
+/// rss -16 % +- 22 %, `one_term` -2 % +- 15.5 %. Measured here: additive -18.7 % +- 26.8 %,
+/// rss -12.2 % +- 22.1 %, `one_term` -1.8 % +- 15.3 % (standard errors 0.5 to 0.8 %); the
+/// mean bootstrap `N_std` is 0.84, 0.91 and 0.88 of the scatter (a bootstrap over 15 runs
+/// sees the runs' plug-in spread, `(n - 1) / n` of the variance, and their sample fourth
+/// moment, low on average for so few); `sigma_0` held at 0 in 49 % of the sets (additive
+/// and rss), the additive N and `sigma_0` confounded (`|r| > 0.9`) in 27 %.
 #[test]
 #[ignore = "1000 sets x 2000 replicates; run in release"]
 fn study_bias_and_scatter_of_n_over_1000_sets() {
