@@ -26,7 +26,7 @@ pub(crate) const SOURCE_TYPES: &[DataType] = &[DataType::Utf8, DataType::LargeUt
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
-pub enum From {
+pub enum Origin {
     /// T counts from each source's first row.
     #[default]
     FirstRow,
@@ -46,7 +46,7 @@ pub struct SpreadParams {
     #[serde(default = "default_at_unit")]
     pub at_unit: String,
     #[serde(default)]
-    pub from: From,
+    pub from: Origin,
     #[serde(default)]
     pub angle: bool,
     #[serde(default)]
@@ -365,8 +365,8 @@ impl Stage for SpreadStage {
                 )));
             }
             let start = match p.from {
-                From::FirstRow => t[0],
-                From::Zero => 0.0,
+                Origin::FirstRow => t[0],
+                Origin::Zero => 0.0,
             };
             let offsets: Vec<f64> = t.iter().map(|x| (x - start) * layout.to_at).collect();
             let Some(spacing) = median_spacing(&offsets) else {
@@ -377,9 +377,15 @@ impl Stage for SpreadStage {
             };
             for (k, &at) in p.at.iter().enumerate() {
                 let row = nearest_row(&offsets, at, spacing).map_err(|r| {
+                    let u = &p.at_unit;
+                    let why = if (r.first..=r.last).contains(&at) {
+                        "has no row within its row spacing of"
+                    } else {
+                        "does not reach"
+                    };
                     StageError::data(format!(
-                        "source `{}` does not reach T = {at} {}: its rows cover {:.6} to {:.6} {} (row spacing {:.3e})",
-                        b.name, p.at_unit, r.first, r.last, p.at_unit, spacing
+                        "source `{}` {why} T = {at} {u}: its rows cover {:.6} to {:.6} {u} (row spacing {spacing:.3e} {u})",
+                        b.name, r.first, r.last
                     ))
                 })?;
                 let v = value[b.rows.start + row];
@@ -582,6 +588,14 @@ mod tests {
         .unwrap_err();
         assert!(
             e.contains("`b`") && e.contains("T = 4 min") && e.contains("1.500000"),
+            "{e}"
+        );
+        // A gap: `c` loses its rows at 60 and 90 s after its start.
+        let mut gap = hand_rows();
+        gap.retain(|r| !(r.0 == "c" && (r.1 == 63.0 || r.1 == 93.0)));
+        let e = run("column = \"heading\"\nat = [75.0]", &gathered(&gap)).unwrap_err();
+        assert!(
+            e.contains("`c` has no row within") && e.contains("T = 75 s"),
             "{e}"
         );
         let one: Vec<_> = hand_rows().into_iter().filter(|r| r.0 == "a").collect();
