@@ -18,7 +18,9 @@
 //!   residual cannot fall below -1).
 //! * **Non-negative.** `N >= 0` and `sigma_0 >= 0`; each weighted step is an exact two-term
 //!   NNLS (every face of the orthant solved, the feasible one with the smallest weighted sum
-//!   of squares kept). When `sigma_0` is held at 0 the fit is the one-term fit in effect.
+//!   of squares kept). When `sigma_0` is held at 0 the additive fit is the one-term fit
+//!   (`N = mean(s / x)` at the fixed point), the rss fit the one-term fit of the variances
+//!   (`N^2 = mean(s^2 / x^2)`).
 //! * **Uncertainty.** The spreads at different T come from the same runs, so they are far from
 //!   independent (the ideal estimator's headings correlate as `sqrt(T1/T2)`). [`bootstrap`]
 //!   resamples the runs with replacement, recomputes every spread from the same resampled runs
