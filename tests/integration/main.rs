@@ -1,6 +1,8 @@
 //! The one integration-test harness: tests through the real `sagnac` binary and through the
 //! library on simulated recordings.
 
+mod alignment_experiment;
+mod alignment_study;
 mod arw_dithered;
 mod arw_rate_biased;
 mod calibration_3step;
