@@ -15,7 +15,7 @@ work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
 mkdir -p "$work/runs" "$work/four"
 for k in $(seq -w 1 30); do
-  "$bin" simulate --preset alignment --set seed="$k" --set inner_start_deg="$((10#$k * 11))" \
+  "$bin" simulate --preset alignment --set seed="$((10#$k))" --set inner_start_deg="$((10#$k * 11))" \
     --set arw_deg_rth='[0.0005, 0.0005, 0.0005]' --out "$work/runs/run$k.parquet" >/dev/null
 done
 cp "$work"/runs/run0[1-4].parquet "$work/four/"

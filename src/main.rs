@@ -148,6 +148,7 @@ enum Command {
 }
 
 fn main() -> ExitCode {
+    sagnac_engine::memory::hold_mmap_threshold();
     let cli = Cli::parse();
     let mut registry = sagnac_stages::builtin_registry();
     let plugins = match &cli.command {

@@ -161,6 +161,33 @@ unsafe fn release(ptr: *mut u8, class: Layout) {
     }
 }
 
+/// Holds glibc's own mmap threshold at [`LARGE`]; call it once at the start of a process.
+///
+/// By default glibc raises the threshold above which it maps a request afresh to the size of
+/// each mapped block it frees (up to 32 MiB), so that after the first large frees, blocks it
+/// used to map come from its heaps instead; there the small allocations that outlive a file
+/// (its results) pin the pages around them, and a process that works through many files
+/// grows with their number. Measured on the alignment experiment's recipe, 40-min runs on 2
+/// threads: 244 MiB peak for 8 files, 509 for 30 and 722 for 60; with the threshold held,
+/// 244 and 263 (and 9.2 s instead of 10.0 for 30). Setting it turns the adjustment off. Below
+/// [`LARGE`] the heaps serve as before; above it this allocator's cache does.
+pub fn hold_mmap_threshold() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        use std::ffi::c_int;
+        const M_MMAP_THRESHOLD: c_int = -3;
+        unsafe extern "C" {
+            fn mallopt(param: c_int, value: c_int) -> c_int;
+        }
+        let threshold = c_int::try_from(LARGE).expect("1 MiB fits an int");
+        // SAFETY: mallopt takes any parameter and value; an unknown one is refused (returns
+        // 0), which leaves glibc as it was.
+        unsafe {
+            mallopt(M_MMAP_THRESHOLD, threshold);
+        }
+    }
+}
+
 /// The system allocator, with large buffers kept for reuse (see the module documentation).
 #[derive(Debug, Default, Clone, Copy)]
 pub struct ReusingAllocator;

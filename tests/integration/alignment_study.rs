@@ -29,6 +29,9 @@ struct SetFit {
     rel: [f64; 3],
     rel_std: [f64; 3],
     sigma0_arcsec: [f64; 3],
+    /// The filter's own heading std over Eq. 19's ideal one, mean over runs, at the first and
+    /// the last T: what the filter expects of the spread beyond the ARW's part.
+    filter_excess: [f64; 2],
 }
 
 fn simulate_runs(dir: &Path, mode: &str, arw: f64, cond: &Condition, rng: &mut ChaCha8Rng) {
@@ -54,6 +57,12 @@ fn simulate_runs(dir: &Path, mode: &str, arw: f64, cond: &Condition, rng: &mut C
             "rate_ripple=[]".to_owned(),
             "lock_in_deg_s=0".to_owned(),
             "sf_run_scatter_ppm=[0, 0]".to_owned(),
+            // The preset's b'-frame errors (the paper's mode differences, which a calibration
+            // removes): a z bias of 0.02 deg/h alone moves the mean heading by 30".
+            "sf_error_ppm=[0, 0, 0]".to_owned(),
+            "misalignment_arcsec=[0, 0, 0, 0, 0]".to_owned(),
+            "bprime_bias_deg_h=[0, 0, 0]".to_owned(),
+            "sf_drift_ppm=0".to_owned(),
         ];
         let name = format!("run{k:02}.parquet");
         let mut args = vec!["simulate", "--preset", "alignment", "--out", name.as_str()];
@@ -113,6 +122,7 @@ fn one_set(dir: &Path, mode: &str, arw: f64, cond: &Condition, rng: &mut ChaCha8
         rel: [0.0; 3],
         rel_std: [0.0; 3],
         sigma0_arcsec: [0.0; 3],
+        filter_excess: filter_excess(&runs.join("out/fine.parquet"), arw, cond.latitude_deg),
     };
     for (k, form) in FORMS.iter().enumerate() {
         let row = fit.iter().find(|r| r["form"] == *form).unwrap();
@@ -122,6 +132,44 @@ fn one_set(dir: &Path, mode: &str, arw: f64, cond: &Condition, rng: &mut ChaCha8
     }
     std::fs::remove_dir_all(&runs).unwrap();
     out
+}
+
+/// The filter's heading std at 12 and 40 min over `N / (W_ie cos L sqrt(T))`, mean over runs.
+fn filter_excess(fine: &Path, arw: f64, latitude_deg: f64) -> [f64; 2] {
+    use arrow::array::{Array, Float64Array};
+    let file = std::fs::File::open(fine).unwrap();
+    let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
+        .unwrap()
+        .build()
+        .unwrap();
+    let (mut sums, mut counts) = ([0.0; 2], [0.0; 2]);
+    let w_ie_deg_h = 15.041_067;
+    for batch in reader {
+        let batch = batch.unwrap();
+        let col = |name: &str| {
+            batch
+                .column_by_name(name)
+                .unwrap()
+                .as_any()
+                .downcast_ref::<Float64Array>()
+                .unwrap()
+                .clone()
+        };
+        let (elapsed, std) = (col("elapsed"), col("heading_std"));
+        for r in 0..elapsed.len() {
+            for (k, t_min) in [12.0, 40.0].iter().enumerate() {
+                if (elapsed.value(r) - t_min * 60.0).abs() < 0.5 {
+                    let ideal = arw
+                        / (w_ie_deg_h
+                            * latitude_deg.to_radians().cos()
+                            * (t_min / 60.0_f64).sqrt());
+                    sums[k] += std.value(r).to_radians() / ideal;
+                    counts[k] += 1.0;
+                }
+            }
+        }
+    }
+    [sums[0] / counts[0], sums[1] / counts[1]]
 }
 
 fn num(v: &Value) -> f64 {
@@ -142,12 +190,12 @@ fn rms(x: &[f64]) -> f64 {
 }
 
 #[test]
-#[ignore = "12 sets x 2 modes x 15 runs of 40 min: run in release (`cargo test --release -- --ignored`)"]
+#[ignore = "24 sets x 2 modes x 15 runs of 40 min (7 min): run in release (`cargo test --release -- --ignored`)"]
 fn over_independent_sets_of_15_runs_the_fits_recover_the_arw_with_honest_uncertainty() {
     let sets: usize = std::env::var("SAGNAC_ALIGN_SETS")
         .ok()
         .and_then(|s| s.parse().ok())
-        .unwrap_or(12);
+        .unwrap_or(24);
     let dir = tempfile::tempdir().unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(16);
     let modes = ["dithered", "rate_biased"];
@@ -185,6 +233,15 @@ fn over_independent_sets_of_15_runs_the_fits_recover_the_arw_with_honest_uncerta
         fits.push(pair);
     }
     eprintln!("{table}");
+    for (m, mode) in modes.iter().enumerate() {
+        let e12: Vec<f64> = fits.iter().map(|f| f[m].filter_excess[0]).collect();
+        let e40: Vec<f64> = fits.iter().map(|f| f[m].filter_excess[1]).collect();
+        eprintln!(
+            "{mode:11}: the filter's heading std over Eq. 19's, mean over sets: {:.3} at 12 min, {:.3} at 40 min",
+            mean(&e12),
+            mean(&e40)
+        );
+    }
     let n = fits.len() as f64;
     let mut failures = Vec::new();
     for (m, mode) in modes.iter().enumerate() {
