@@ -70,6 +70,7 @@ fn demo(registry: &Registry, out: &Path, mode: DemoMode) -> Result<(), String> {
         sets: Vec::new(),
         out: out.join("results"),
         threads: None,
+        shard: None,
     };
     let report = run_pipeline(&req, registry, &NoProgress).map_err(|e| e.to_string())?;
     let results = report.files[0].outcome.as_ref().map_err(Clone::clone)?;

@@ -23,6 +23,7 @@ static ALLOCATOR: sagnac_engine::memory::ReusingAllocator = sagnac_engine::memor
 use sagnac_engine::diagnostic::{Diagnostic, did_you_mean};
 use sagnac_engine::fan_in_run::validate_fan_in;
 use sagnac_engine::runner::{RunFailure, RunRequest, prepare, run};
+use sagnac_engine::shard::Shard;
 
 /// Exit code of a run that failed.
 const EXIT_FAILED: u8 = 1;
@@ -74,6 +75,19 @@ enum Command {
         /// Print each stage's wall time on stderr when the run ends (summed over input files).
         #[arg(long)]
         timings: bool,
+        /// Run only shard K of N of the sorted inputs (file k when k mod N = K), into
+        /// OUT/shard-K-of-N; `sagnac merge OUT` gathers the shards.
+        #[arg(long, value_name = "K/N")]
+        shard: Option<String>,
+    },
+    /// Gather the shards of a `--shard` batch (OUT/shard-K-of-N) into OUT, as one run over
+    /// all files would have written it; a missing shard or a failed file is reported.
+    Merge {
+        /// The `--out` directory the shards were run into.
+        out: PathBuf,
+        /// `text` lists the files; `json` prints exactly the merged summary on stdout.
+        #[arg(long, value_enum, default_value = "text")]
+        format: Format,
     },
     /// Check a pipeline without running it (plans against the input's schema when given).
     Validate {
@@ -169,6 +183,7 @@ fn main() -> ExitCode {
             threads,
             format,
             timings,
+            shard,
             ..
         } => cmd_run(
             &registry,
@@ -176,9 +191,10 @@ fn main() -> ExitCode {
             &inputs,
             &sets,
             out,
-            (threads, timings),
+            (threads, timings, shard.as_deref()),
             format,
         ),
+        Command::Merge { out, format } => cmd_merge(&out, format),
         Command::Validate {
             pipeline,
             input,
@@ -270,12 +286,19 @@ fn cmd_run(
     inputs: &[String],
     sets: &[String],
     out: PathBuf,
-    (threads, timings): (Option<usize>, bool),
+    (threads, timings, shard): (Option<usize>, bool, Option<&str>),
     format: Format,
 ) -> ExitCode {
     let sets = match parse_sets(sets) {
         Ok(s) => s,
         Err(code) => return code,
+    };
+    let shard = match shard.map(Shard::parse).transpose() {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return ExitCode::from(EXIT_INVALID);
+        }
     };
     let inputs = match expand_inputs(inputs) {
         Ok(i) => i,
@@ -290,6 +313,7 @@ fn cmd_run(
         sets,
         out,
         threads,
+        shard,
     };
     let progress = progress::TerminalProgress::new(timings);
     match run(&req, registry, &progress) {
@@ -322,6 +346,46 @@ fn cmd_run(
             progress.finish();
             progress.print_before_failure();
             eprintln!("{f}");
+            ExitCode::from(EXIT_FAILED)
+        }
+    }
+}
+
+fn cmd_merge(out: &std::path::Path, format: Format) -> ExitCode {
+    match sagnac_engine::shard::merge(out) {
+        Ok(merged) => {
+            let files = merged.summary["files"].as_array().map_or(0, Vec::len);
+            match format {
+                Format::Json => outln!(
+                    "{}",
+                    serde_json::to_string_pretty(&merged.summary).unwrap_or_default()
+                ),
+                Format::Text => {
+                    for f in merged.summary["files"].as_array().into_iter().flatten() {
+                        outln!(
+                            "== {}: {}",
+                            f["input"].as_str().unwrap_or_default(),
+                            if f["status"] == "ok" { "ok" } else { "FAILED" }
+                        );
+                    }
+                    outln!("merged {files} files into {}", out.display());
+                }
+            }
+            for (input, e) in &merged.failed {
+                eprintln!("error: {input}: {e}");
+            }
+            if merged.failed.is_empty() {
+                ExitCode::SUCCESS
+            } else {
+                eprintln!(
+                    "error: {} of {files} input files failed (see above; the others completed)",
+                    merged.failed.len()
+                );
+                ExitCode::from(EXIT_FAILED)
+            }
+        }
+        Err(e) => {
+            eprintln!("error: {e}");
             ExitCode::from(EXIT_FAILED)
         }
     }

@@ -663,6 +663,7 @@ mod tests {
                 sets: Vec::new(),
                 out: dir.path().join(format!("out{threads}")),
                 threads: Some(threads),
+                shard: None,
             };
             let report = run_fan_in(&req, &registry(&peak), &NoProgress).unwrap();
             assert_eq!(peak.load(Ordering::SeqCst), threads, "{threads} threads");

@@ -23,6 +23,7 @@ pub mod registry;
 pub mod repeat;
 pub mod runner;
 pub mod schema;
+pub mod shard;
 pub mod stage;
 pub mod table;
 

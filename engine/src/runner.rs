@@ -19,6 +19,7 @@ use crate::output::{StagingDir, write_json, write_results};
 use crate::plan::{PlannedPipeline, plan_pipeline};
 use crate::plugin::with_pipeline_plugins;
 use crate::registry::Registry;
+use crate::shard::Shard;
 use crate::stage::CreateCtx;
 use crate::table::Table;
 
@@ -32,6 +33,9 @@ pub struct RunRequest {
     pub out: PathBuf,
     /// `--threads`; overrides `[settings] threads`.
     pub threads: Option<usize>,
+    /// `--shard K/N`: run only this shard's share of the sorted inputs, into
+    /// `out/shard-K-of-N` (see [`crate::shard`]).
+    pub shard: Option<Shard>,
 }
 
 /// Why a run did not complete.
@@ -127,6 +131,13 @@ pub fn run(
     if load_pipeline(&req.pipeline, &sets_for(req, first), UnsetVars::Error)
         .is_ok_and(|c| c.fan_in.is_some())
     {
+        if req.shard.is_some() {
+            return Err(RunFailure::Invalid(Diagnostics(vec![
+                crate::diagnostic::Diagnostic::new(
+                    "`--shard` does not yet split a pipeline with `[fan_in]`; run it without",
+                ),
+            ])));
+        }
         return run_fan_in(req, registry, progress);
     }
     // Plan the first (or only) file up front: a pipeline that is invalid for reasons that do
@@ -139,7 +150,7 @@ pub fn run(
     let pool = thread_pool(threads)?;
     let pipeline_name = req.pipeline.display().to_string();
 
-    if req.inputs.len() <= 1 {
+    if req.inputs.len() <= 1 && req.shard.is_none() {
         let planned = planned.map_err(RunFailure::Invalid)?;
         let staging = StagingDir::create(&req.out).map_err(RunFailure::Failed)?;
         let (mut output, results) = pool
@@ -181,10 +192,30 @@ pub fn run(
         return Err(RunFailure::Invalid(d.clone()));
     }
     drop(planned);
-    let staging = StagingDir::create(&req.out).map_err(RunFailure::Failed)?;
-    let dirs = batch_dir_names(&req.inputs);
+    // A shard's files and result directories are those a run over all of them would give.
+    let (inputs, dirs, out, shard) = match req.shard {
+        None => (
+            req.inputs.clone(),
+            batch_dir_names(&req.inputs),
+            req.out.clone(),
+            None,
+        ),
+        Some(s) => {
+            let mut all = req.inputs.clone();
+            all.sort();
+            let names = batch_dir_names(&all);
+            let mine = s.select(all.len());
+            (
+                mine.iter().map(|&k| all[k].clone()).collect(),
+                mine.iter().map(|&k| names[k].clone()).collect(),
+                req.out.join(s.dir_name()),
+                Some(s.summary(&all)),
+            )
+        }
+    };
+    let staging = StagingDir::create(&out).map_err(RunFailure::Failed)?;
     let outcomes: Vec<(FileOutcome, Value, Option<RunOutput>)> = pool.install(|| {
-        req.inputs
+        inputs
             .par_iter()
             .zip(&dirs)
             .map(|(input, dir)| {
@@ -250,7 +281,10 @@ pub fn run(
         entries.push(e);
         outputs.extend(o);
     }
-    let summary = json!({ "pipeline": pipeline_name, "files": entries });
+    let mut summary = json!({ "pipeline": pipeline_name, "files": entries });
+    if let Some(shard) = shard {
+        summary["shard"] = shard;
+    }
     write_json(&staging.path.join("summary.json"), &summary).map_err(RunFailure::Failed)?;
     for o in &mut outputs {
         o.commit_files()

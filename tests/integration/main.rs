@@ -19,3 +19,4 @@ mod plot;
 mod plugins;
 mod robust_arw_study;
 mod scale_factor_vs_rate;
+mod shard;
