@@ -10,6 +10,7 @@ mod calibration_study;
 mod cli_inspect;
 mod cli_run;
 mod cli_validate;
+mod cluster_docs;
 mod common;
 mod compare_modes;
 mod fan_in;
