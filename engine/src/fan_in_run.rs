@@ -213,7 +213,9 @@ pub fn plan_fan_in(
                 .iter()
                 .any(|o| o.metadata().contains_key(key))
         });
-        if !carried {
+        // Validating without an input, the per-file part is planned on defaults that carry
+        // no file metadata.
+        if !carried && !inputs.is_empty() {
             errors.push(
                 Diagnostic::new(format!(
                     "no per-file output carries metadata `{key}` named in `[fan_in] agree`"

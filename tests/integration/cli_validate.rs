@@ -176,7 +176,19 @@ fn toml_syntax_error_has_a_position() {
 #[test]
 fn the_shipped_recipes_validate_offline() {
     let dir = tempfile::tempdir().unwrap();
-    let recipe = super::common::repo().join("pipelines/arw_dithered.toml");
-    let o = sagnac(dir.path(), &["validate", recipe.to_str().unwrap()]);
-    assert_eq!(o.code, 0, "{}{}", o.stdout, o.stderr);
+    let mut recipes: Vec<_> = std::fs::read_dir(super::common::repo().join("pipelines"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "toml"))
+        .collect();
+    recipes.sort();
+    assert!(recipes.len() >= 10, "{recipes:?}");
+    for recipe in recipes {
+        // This one loads a plugin library that only a release build of its crate makes.
+        if recipe.ends_with("arw_dithered_despiked.toml") {
+            continue;
+        }
+        let o = sagnac(dir.path(), &["validate", recipe.to_str().unwrap()]);
+        assert_eq!(o.code, 0, "{}: {}{}", recipe.display(), o.stdout, o.stderr);
+    }
 }

@@ -4,16 +4,20 @@
 //! column, sample rate or recording format to check: the columns, their units and the schema
 //! metadata are the file's.
 
+use std::collections::BTreeMap;
 use std::fs::File;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
-use arrow::datatypes::SchemaRef;
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use sagnac_engine::{
     CreateCtx, ExecCtx, ParamDoc, ParamError, PlanError, PortDoc, Stage, StageDoc, StageError,
     StagePlan, Table, TypedFactory,
 };
 use serde::Deserialize;
+
+use super::common::is_unset;
 
 /// Rows read at most: a result table, not a recording (`read` is for those).
 const MAX_ROWS: i64 = 10_000_000;
@@ -22,34 +26,70 @@ const MAX_ROWS: i64 = 10_000_000;
 #[serde(deny_unknown_fields)]
 pub struct ReadTableParams {
     pub path: String,
+    #[serde(default)]
+    pub columns: BTreeMap<String, ColumnType>,
+}
+
+/// A column type as a recipe names it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ColumnType {
+    String,
+    Float,
+    Integer,
+    Bool,
+}
+
+impl ColumnType {
+    fn data_type(self) -> DataType {
+        match self {
+            Self::String => DataType::Utf8,
+            Self::Float => DataType::Float64,
+            Self::Integer => DataType::Int64,
+            Self::Bool => DataType::Boolean,
+        }
+    }
 }
 
 #[derive(Debug)]
 struct ReadTable {
     path: PathBuf,
+    columns: BTreeMap<String, ColumnType>,
+    /// Validating without the file (its path a `${var}` left unset): plan `columns`.
+    offline_default: bool,
 }
 
 pub fn factory() -> TypedFactory<ReadTableParams> {
     let doc = StageDoc {
         kind: "read_table".into(),
         summary: "Reads a result table sagnac wrote (a Parquet file of a run's results directory, e.g. `out/alignment_fit.parquet`) whole and as it is: its columns, units and metadata. Planning opens only the footer. For recordings use `read`.".into(),
-        params: vec![ParamDoc::required(
-            "path",
-            "string",
-            "the Parquet file (relative to the working directory)",
-        )],
+        params: vec![
+            ParamDoc::required(
+                "path",
+                "string",
+                "the Parquet file (relative to the working directory)",
+            ),
+            ParamDoc::optional(
+                "columns",
+                "{ column = \"string\" | \"float\" | \"integer\" | \"bool\" }",
+                "{} (none checked)",
+                "columns the pipeline reads, with their types: planning checks the file has them (an error naming the file and the column otherwise); validating without the file, the plan is these columns",
+            ),
+        ],
         inputs: vec![],
         optional_inputs: 0,
         outputs: vec![PortDoc::new("main", "the table")],
         example: "[stages.fit_rb]\ntype = \"read_table\"\nparams = { path = \"${rate_biased}\" }\n"
             .into(),
     };
-    TypedFactory::new(doc, |p: ReadTableParams, _: &CreateCtx| {
+    TypedFactory::new(doc, |p: ReadTableParams, ctx: &CreateCtx| {
         if p.path.trim().is_empty() {
             return Err(vec![ParamError::new("path", "must not be empty")]);
         }
         Ok(Box::new(ReadTable {
+            offline_default: ctx.offline && is_unset(&p.path),
             path: PathBuf::from(p.path),
+            columns: p.columns,
         }) as Box<dyn Stage>)
     })
 }
@@ -77,9 +117,46 @@ fn read_whole(
 
 impl Stage for ReadTable {
     fn plan(&self, _inputs: &[SchemaRef]) -> Result<StagePlan, PlanError> {
+        if self.offline_default {
+            let fields: Vec<Field> = self
+                .columns
+                .iter()
+                .map(|(name, ty)| Field::new(name, ty.data_type(), true))
+                .collect();
+            return Ok(StagePlan::new(vec![Arc::new(Schema::new(fields))]));
+        }
         let builder = self
             .builder()
             .map_err(|m| PlanError::invalid(m).at_param(Some("path")))?;
+        let schema = builder.schema();
+        let mut errors = Vec::new();
+        for (name, ty) in &self.columns {
+            match schema.field_with_name(name) {
+                Ok(f) if *f.data_type() == ty.data_type() => {}
+                Ok(f) => errors.push(
+                    PlanError::invalid(format!(
+                        "{}: column `{name}` is {}, not {ty:?}",
+                        self.path.display(),
+                        f.data_type()
+                    ))
+                    .at_param(Some("columns")),
+                ),
+                Err(_) => errors.push(
+                    PlanError::invalid(format!(
+                        "{} has no column `{name}` (its columns: {})",
+                        self.path.display(),
+                        schema
+                            .fields()
+                            .iter()
+                            .map(|f| f.name().as_str())
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    ))
+                    .at_param(Some("columns")),
+                ),
+            }
+        }
+        PlanError::collect(errors)?;
         let rows = builder.metadata().file_metadata().num_rows();
         if rows > MAX_ROWS {
             return Err(PlanError::invalid(format!(
@@ -146,6 +223,53 @@ mod tests {
             got.metadata().get("latitude_deg").map(String::as_str),
             Some("40")
         );
+    }
+
+    #[test]
+    fn the_columns_a_pipeline_reads_are_checked_and_planned_offline() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("fit.parquet");
+        let schema = Arc::new(Schema::new(vec![
+            Field::new("form", DataType::Utf8, false),
+            Field::new("N", DataType::Float64, false),
+        ]));
+        let cols: Vec<ArrayRef> = vec![
+            Arc::new(StringArray::from(vec!["rss"])),
+            Arc::new(Float64Array::from(vec![0.001])),
+        ];
+        let table = Table::from_columns(schema, &cols, 16).unwrap();
+        sagnac_engine::output::write_parquet(&path, &table).unwrap();
+        let shown = format!("{:?}", path.display().to_string());
+        let ok = format!("path = {shown}\ncolumns = {{ form = \"string\", N = \"float\" }}");
+        assert!(run_stage(&factory(), &ok, &[]).is_ok());
+        let bad = format!("path = {shown}\ncolumns = {{ form = \"float\", N_std = \"float\" }}");
+        let e = run_stage(&factory(), &bad, &[]).unwrap_err();
+        assert!(e.contains("column `form` is Utf8, not Float"), "{e}");
+        assert!(
+            e.contains("has no column `N_std` (its columns: form, N)"),
+            "{e}"
+        );
+        // Validating without the file: the declared columns are the plan.
+        let stage = sagnac_engine::StageFactory::create(
+            &factory(),
+            &sagnac_engine::StageParams::from_table(
+                "path = \"${fit}\"\ncolumns = { form = \"string\", N = \"float\" }"
+                    .parse()
+                    .unwrap(),
+            ),
+            &CreateCtx {
+                offline: true,
+                ..CreateCtx::default()
+            },
+        )
+        .unwrap();
+        let plan = stage.plan(&[]).unwrap();
+        let names: Vec<&str> = plan.outputs[0]
+            .fields()
+            .iter()
+            .map(|f| f.name().as_str())
+            .collect();
+        assert_eq!(names, ["N", "form"]);
     }
 
     #[test]
