@@ -182,24 +182,26 @@ pub fn per_file_config(config: &PipelineConfig) -> PipelineConfig {
     part
 }
 
-/// Whether a per-file result is a result of the whole pipeline: nothing of the gathering part
-/// reads it, or `[results] keep` names it.
-pub fn is_whole_result(config: &PipelineConfig, stage: &str, port: Option<&str>) -> bool {
+/// Whether output `port` of per-file stage `stage` (whose ports are `port_names`) is a result
+/// of the whole pipeline: nothing of the gathering part reads it, or `[results] keep` names it.
+pub fn is_whole_result(
+    config: &PipelineConfig,
+    stage: &str,
+    port_names: &[String],
+    port: usize,
+) -> bool {
     let fan_in = config.fan_in.as_ref().expect("a fan-in pipeline");
-    let read = gathered_reads(config, fan_in)
-        .iter()
-        .any(|r| r.stage == stage && port_is(r.port.as_deref(), port));
-    let kept = config
-        .keep
-        .iter()
-        .any(|k| k.stage == stage && port_is(k.port.as_deref(), port));
+    // `id` and `id.<first port>` name the same port.
+    let names = |r: &InputRef| {
+        r.stage == stage
+            && match &r.port {
+                None => port == 0,
+                Some(p) => port_names.get(port) == Some(p),
+            }
+    };
+    let read = gathered_reads(config, fan_in).iter().any(names);
+    let kept = config.keep.iter().any(names);
     !read || kept
-}
-
-/// Whether two port references name the same port (`None` is the first port, which a result
-/// name leaves out).
-fn port_is(reference: Option<&str>, result: Option<&str>) -> bool {
-    reference == result
 }
 
 /// The gathering part, or `None` when every stage runs per file: the other stages, and for
@@ -384,8 +386,18 @@ inputs = ["fit", "fit.extra"]
                 ("spread", "spread")
             ]
         );
-        assert!(!is_whole_result(&c, "fit", None));
-        assert!(!is_whole_result(&c, "read", None));
-        assert!(is_whole_result(&c, "fit", Some("other")));
+        let ports = ["main".to_owned(), "extra".to_owned(), "other".to_owned()];
+        assert!(!is_whole_result(&c, "fit", &ports, 0));
+        assert!(!is_whole_result(&c, "fit", &ports, 1));
+        assert!(!is_whole_result(&c, "read", &ports, 0));
+        assert!(is_whole_result(&c, "fit", &ports, 2));
+        // The first port named explicitly is the first port.
+        let text = TEXT.replace(
+            r#"inputs = ["fit", "fit.extra"]"#,
+            r#"inputs = ["fit.main"]"#,
+        );
+        let c = parse(&text, "a.parquet").unwrap();
+        assert!(!is_whole_result(&c, "fit", &ports, 0));
+        assert!(is_whole_result(&c, "fit", &ports, 1));
     }
 }

@@ -22,6 +22,7 @@ use crate::plugin::with_pipeline_plugins;
 use crate::registry::Registry;
 use crate::runner::{
     FailureRecorder, FileOutcome, RunFailure, RunReport, RunRequest, batch_dir_names, thread_pool,
+    with_input,
 };
 use crate::stage::CreateCtx;
 use crate::table::Table;
@@ -33,6 +34,15 @@ pub struct PlannedFile {
     /// The file's stem, made unique: its rows' `source` and its result directory.
     pub source: String,
     pub plan: Result<PlannedPipeline, String>,
+}
+
+impl PlannedFile {
+    /// The input as messages name it.
+    fn shown(&self) -> String {
+        self.input
+            .as_ref()
+            .map_or_else(|| "the input".to_owned(), |p| p.display().to_string())
+    }
 }
 
 /// A per-file result gathered over the files.
@@ -64,15 +74,6 @@ fn stand_in_kind(id: &str) -> String {
     format!("{id} (gathered)")
 }
 
-fn sets_with_input(sets: &[(String, String)], input: Option<&str>) -> Vec<(String, String)> {
-    let mut out: Vec<(String, String)> =
-        sets.iter().filter(|(k, _)| k != "input").cloned().collect();
-    if let Some(i) = input {
-        out.push(("input".to_owned(), i.to_owned()));
-    }
-    out
-}
-
 fn file_diagnostics(input: &Path, d: Diagnostics) -> Vec<Diagnostic> {
     d.0.into_iter()
         .map(|mut x| {
@@ -100,8 +101,8 @@ pub fn plan_fan_in(
         UnsetVars::Error
     };
     let first = inputs.first().map(|p| p.display().to_string());
-    let config = load_pipeline(pipeline, &sets_with_input(sets, first.as_deref()), unset)?;
-    let probe = load_pipeline(pipeline, &sets_with_input(sets, Some(INPUT_PROBE)), unset)?;
+    let config = load_pipeline(pipeline, &with_input(sets, first.as_deref()), unset)?;
+    let probe = load_pipeline(pipeline, &with_input(sets, Some(INPUT_PROBE)), unset)?;
     let fan_in = config.fan_in.clone().expect("a fan-in pipeline");
     let mut errors = check(&config, &probe);
     if inputs.is_empty() && !offline {
@@ -133,7 +134,7 @@ pub fn plan_fan_in(
     }
     for (input, source) in inputs.iter().zip(sources) {
         let shown = input.display().to_string();
-        let plan = load_pipeline(pipeline, &sets_with_input(sets, Some(&shown)), unset)
+        let plan = load_pipeline(pipeline, &with_input(sets, Some(&shown)), unset)
             .and_then(|c| plan_pipeline(per_file_config(&c), &registry, &ctx));
         let plan = match plan {
             Ok(p) => Ok(p),
@@ -165,11 +166,6 @@ pub fn plan_fan_in(
             .collect();
         return Err(Diagnostics(all));
     };
-    let shown = |f: &PlannedFile| {
-        f.input
-            .as_ref()
-            .map_or_else(|| "the input".to_owned(), |p| p.display().to_string())
-    };
 
     // `agree`: one value per key across the files, in every per-file output that carries it.
     for (key, span) in &fan_in.agree {
@@ -196,11 +192,11 @@ pub fn plan_fan_in(
                 errors.push(
                     Diagnostic::new(format!(
                         "input {}: metadata `{key}` is {} in the output of `{}`, but {} for {}",
-                        shown(f),
+                        f.shown(),
                         value(y),
                         stage.id,
                         value(x),
-                        shown(planned[0].0)
+                        planned[0].0.shown()
                     ))
                     .at(&config.source, span.clone())
                     .label("`agree` requires one value across the input files"),
@@ -231,17 +227,16 @@ pub fn plan_fan_in(
         let stage = reference.stages[r.node].id.clone();
         let schemas: Vec<(String, &arrow::datatypes::Schema)> = planned
             .iter()
-            .map(|(f, p)| (shown(f), p.stages[r.node].plan.outputs[r.port].as_ref()))
+            .map(|(f, p)| (f.shown(), p.stages[r.node].plan.outputs[r.port].as_ref()))
             .collect();
         let named: Vec<(&str, &arrow::datatypes::Schema)> =
             schemas.iter().map(|(n, s)| (n.as_str(), *s)).collect();
         match gathered_schema(&fan_in.source_column, &named) {
             Ok(schema) => {
-                let port_name =
-                    (r.port > 0).then(|| reference.stages[r.node].port_names[r.port].as_str());
+                let port_names = &reference.stages[r.node].port_names;
                 gathered.push(GatheredResult {
                     name: r.name.clone(),
-                    whole_result: is_whole_result(&config, &stage, port_name),
+                    whole_result: is_whole_result(&config, &stage, port_names, r.port),
                     stage,
                     port: r.port,
                     schema,
@@ -401,11 +396,6 @@ pub fn run_fan_in(
         .into_iter()
         .map(|m| m.into_inner().unwrap_or_else(PoisonError::into_inner))
         .collect();
-    let shown = |f: &PlannedFile| {
-        f.input
-            .as_ref()
-            .map_or_else(String::new, |p| p.display().to_string())
-    };
     if fan_in.on_failure == OnFailure::Stop
         && let Some((f, r)) = planned
             .files
@@ -417,7 +407,7 @@ pub fn run_fan_in(
         let e = r.output.as_ref().err().cloned().unwrap_or_default();
         return Err(RunFailure::Failed(format!(
             "input {}: {e} (`[fan_in] on_failure = \"stop\"`: the run stops at the first failed file)",
-            shown(f)
+            f.shown()
         )));
     }
     let ok: Vec<(&PlannedFile, &RunOutput)> = planned
@@ -435,7 +425,7 @@ pub fn run_fan_in(
                 .zip(&runs)
                 .filter_map(|(f, r)| Some(format!(
                     "{}: {}",
-                    shown(f),
+                    f.shown(),
                     r.as_ref()?.output.as_ref().err()?
                 )))
                 .collect::<Vec<_>>()
@@ -485,25 +475,39 @@ pub fn run_fan_in(
     };
     let summary_results = write_results(&staging.path, &results).map_err(RunFailure::Failed)?;
 
-    let entries: Vec<Value> = planned
+    // Per file, what the report and the summary say of it.
+    let files: Vec<FileOutcome> = planned
         .files
         .iter()
         .zip(&runs)
-        .map(|(f, r)| {
-            let (status, error, warnings, notes) = match r {
-                None => ("not run", Value::Null, Vec::new(), Vec::new()),
-                Some(r) => match &r.output {
-                    Ok(_) => ("ok", Value::Null, r.warnings.clone(), r.notes.clone()),
-                    Err(e) => ("failed", json!(e), r.warnings.clone(), r.notes.clone()),
-                },
+        .map(|(f, r)| FileOutcome {
+            input: f.input.clone(),
+            outcome: match r.as_ref().map(|r| &r.output) {
+                Some(Ok(_)) => Ok(Vec::new()),
+                Some(Err(e)) => Err(e.clone()),
+                None => Err("not run".to_owned()),
+            },
+            warnings: r.as_ref().map(|r| r.warnings.clone()).unwrap_or_default(),
+            notes: r.as_ref().map(|r| r.notes.clone()).unwrap_or_default(),
+        })
+        .collect();
+    let entries: Vec<Value> = planned
+        .files
+        .iter()
+        .zip(files.iter().zip(&runs))
+        .map(|(f, (o, r))| {
+            let status = match (r, &o.outcome) {
+                (None, _) => "not run",
+                (Some(_), Ok(_)) => "ok",
+                (Some(_), Err(_)) => "failed",
             };
             json!({
-                "input": shown(f),
+                "input": f.shown(),
                 "source": f.source,
                 "status": status,
-                "error": error,
-                "warnings": warnings,
-                "notes": notes,
+                "error": o.outcome.as_ref().err(),
+                "warnings": o.warnings,
+                "notes": o.notes,
             })
         })
         .collect();
@@ -532,30 +536,6 @@ pub fn run_fan_in(
     }
     let out_dir = staging.commit().map_err(RunFailure::Failed)?;
 
-    let files = planned
-        .files
-        .iter()
-        .zip(summary["files"].as_array().into_iter().flatten())
-        .map(|(f, e)| {
-            let strings = |key: &str| -> Vec<String> {
-                e[key]
-                    .as_array()
-                    .into_iter()
-                    .flatten()
-                    .filter_map(|v| v.as_str().map(str::to_owned))
-                    .collect()
-            };
-            FileOutcome {
-                input: f.input.clone(),
-                outcome: match e["status"].as_str() {
-                    Some("ok") => Ok(Vec::new()),
-                    _ => Err(e["error"].as_str().unwrap_or("not run").to_owned()),
-                },
-                warnings: strings("warnings"),
-                notes: strings("notes"),
-            }
-        })
-        .collect();
     Ok(RunReport {
         summary,
         files,

@@ -48,11 +48,10 @@ pub fn gathered_schema(
             });
         if !same {
             return Err(format!(
-                "its columns [{}] differ from those of {first_name} [{}]",
+                "{name}: its columns [{}] differ from those of {first_name} [{}]",
                 show(schema),
                 show(first)
-            ))
-            .map_err(|e| format!("{name}: {e}"));
+            ));
         }
         for (f, other) in fields.iter_mut().zip(schema.fields()) {
             let kept = agreeing(f.metadata(), other.metadata());

@@ -83,11 +83,16 @@ impl RunReport {
     }
 }
 
-pub(crate) fn sets_for(req: &RunRequest, input: Option<&Path>) -> Vec<(String, String)> {
-    let mut sets = req.sets.clone();
+fn sets_for(req: &RunRequest, input: Option<&Path>) -> Vec<(String, String)> {
+    with_input(&req.sets, input.map(|i| i.display().to_string()).as_deref())
+}
+
+/// `--set` pairs with `input` set to `input` when there is one (replacing a `--set input=`).
+pub(crate) fn with_input(sets: &[(String, String)], input: Option<&str>) -> Vec<(String, String)> {
+    let mut sets = sets.to_vec();
     if let Some(i) = input {
         sets.retain(|(k, _)| k != "input");
-        sets.push(("input".to_owned(), i.display().to_string()));
+        sets.push(("input".to_owned(), i.to_owned()));
     }
     sets
 }
