@@ -6,6 +6,16 @@ use sagnac_engine::schema::{NUMERIC, require_column, unit_of};
 
 use crate::units::{Kind, Unit};
 
+/// The turntable angle a stage reads by default: `sync`'s delay-compensated `table_angle` when
+/// the input has it, else the recorded `inner_angle`.
+pub fn default_inner_angle(schema: &Schema) -> &'static str {
+    if schema.field_with_name("table_angle").is_ok() {
+        "table_angle"
+    } else {
+        "inner_angle"
+    }
+}
+
 /// Checks that every named column exists and is numeric; all problems at once. `param` is the
 /// parameter that lists them (errors point at the offending element).
 pub fn numeric_columns<'a>(

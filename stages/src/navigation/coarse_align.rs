@@ -13,7 +13,7 @@ use sagnac_engine::{
 };
 use serde::Deserialize;
 
-use super::setup::{self, EulerDeg, Layout, NavInput};
+use super::setup::{self, Layout, NavInput};
 use crate::kernels::coarse_align::align_i0;
 use crate::kernels::simulate::geometry::normal_gravity;
 use crate::kernels::strapdown::attitude::euler_from_dcm;
@@ -107,13 +107,6 @@ pub struct CoarseAlign {
     p: CoarseAlignParams,
 }
 
-/// The alignment needs no initial attitude; the navigation setup is asked for a level one.
-const NO_ATTITUDE: EulerDeg = EulerDeg {
-    roll_deg: 0.0,
-    pitch_deg: 0.0,
-    heading_deg: 0.0,
-};
-
 impl CoarseAlign {
     fn input(&self, fs: f64) -> NavInput<'_> {
         let p = &self.p;
@@ -124,7 +117,8 @@ impl CoarseAlign {
             latitude_deg: p.latitude_deg,
             longitude_deg: Some(0.0),
             height_m: p.height_m,
-            initial: Some(NO_ATTITUDE),
+            // The alignment needs no initial attitude.
+            initial: Some(setup::LEVEL),
             inner_angle: None,
             outer_angle: None,
             output_rate_hz: fs,

@@ -161,13 +161,6 @@ pub struct FineAlign {
     p: FineAlignParams,
 }
 
-/// The setup's initial attitude is not used: the coarse one is.
-const LEVEL: EulerDeg = EulerDeg {
-    roll_deg: 0.0,
-    pitch_deg: 0.0,
-    heading_deg: 0.0,
-};
-
 impl FineAlign {
     fn input(&self) -> NavInput<'_> {
         let p = &self.p;
@@ -178,7 +171,8 @@ impl FineAlign {
             latitude_deg: p.latitude_deg,
             longitude_deg: Some(0.0),
             height_m: p.height_m,
-            initial: Some(LEVEL),
+            // The setup's initial attitude is not used: the coarse one is.
+            initial: Some(setup::LEVEL),
             inner_angle: None,
             outer_angle: None,
             output_rate_hz: 2.0 * p.filter_rate_hz,
@@ -187,13 +181,10 @@ impl FineAlign {
     }
 
     fn inner(&self, schema: &Schema) -> String {
-        self.p.inner_angle.clone().unwrap_or_else(|| {
-            if schema.field_with_name("table_angle").is_ok() {
-                "table_angle".into()
-            } else {
-                "inner_angle".into()
-            }
-        })
+        self.p
+            .inner_angle
+            .clone()
+            .unwrap_or_else(|| crate::columns::default_inner_angle(schema).into())
     }
 
     /// The layout, the inner angle's factor to deg.

@@ -51,6 +51,13 @@ pub struct EulerDeg {
     pub heading_deg: f64,
 }
 
+/// The initial attitude a stage that needs none asks the setup for.
+pub const LEVEL: EulerDeg = EulerDeg {
+    roll_deg: 0.0,
+    pitch_deg: 0.0,
+    heading_deg: 0.0,
+};
+
 /// The docs of the params the alignment stages share with the navigation: the increment
 /// columns, the time and the site.
 pub fn increment_param_docs() -> Vec<ParamDoc> {
@@ -65,7 +72,7 @@ pub fn increment_param_docs() -> Vec<ParamDoc> {
             "acc_columns",
             "[string]",
             "[\"dv_x\", \"dv_y\", \"dv_z\"]",
-            "the b-frame velocity increments",
+            "the compensated b-frame velocity increments",
         ),
         ParamDoc::optional("time", "string", "\"time\"", "the time column"),
         ParamDoc::optional(
@@ -380,11 +387,7 @@ pub fn plan(p: &NavInput, schema: &Schema) -> (Layout, Vec<PlanError>) {
         None
     } else {
         let inner = p.inner_angle.cloned().unwrap_or_else(|| {
-            if schema.field_with_name("table_angle").is_ok() {
-                AngleSource::Column("table_angle".into())
-            } else {
-                AngleSource::Column("inner_angle".into())
-            }
+            AngleSource::Column(crate::columns::default_inner_angle(schema).into())
         });
         let mut plan_angle = |src: &AngleSource, name: &str, what: &str| match src {
             AngleSource::Fixed(deg) => Some(PlannedAngle::Fixed(deg.to_radians())),

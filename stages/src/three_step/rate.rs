@@ -380,13 +380,10 @@ impl RateStepStage {
         if let Err(e) = require_column(schema, &p.time, &[DataType::Float64], Some("time")) {
             errors.push(e);
         }
-        let inner = p.inner_angle.clone().unwrap_or_else(|| {
-            if schema.field_with_name("table_angle").is_ok() {
-                "table_angle".into()
-            } else {
-                "inner_angle".into()
-            }
-        });
+        let inner = p
+            .inner_angle
+            .clone()
+            .unwrap_or_else(|| crate::columns::default_inner_angle(schema).into());
         let mut inner_to_rad = f64::NAN;
         match require_column(schema, &inner, &[DataType::Float64], Some("inner_angle")) {
             Ok(f) => {

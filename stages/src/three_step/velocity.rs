@@ -120,8 +120,8 @@ pub fn factory(step: Step) -> TypedFactory<VelocityStepParams> {
         summary: format!(
             "{what}. Velocity-domain measurements and regressors for `rls`: the static-base navigation's velocity errors v_e, v_n (m/s) at output_rate_hz and, for every parameter, v_e.<parameter> and v_n.<parameter> (m/s per ppm, arcsec or deg/h), propagated with the record's own increments and attitude, Earth rate and Coriolis included (methods.md 3.0). Checks that the record's motion is the step's."
         ),
-        params: vec![
-            ParamDoc::optional(
+        params: [
+            vec![ParamDoc::optional(
                 "parameters",
                 "[string]",
                 &format!("{defaults:?}"),
@@ -129,34 +129,9 @@ pub fn factory(step: Step) -> TypedFactory<VelocityStepParams> {
                     "the parameters to make regressors for: any of {}",
                     names.join(", ")
                 ),
-            ),
-            ParamDoc::optional(
-                "columns",
-                "[string]",
-                "[\"dtheta_x\", \"dtheta_y\", \"dtheta_z\"]",
-                "the compensated b-frame angle increments (after `compensate`)",
-            ),
-            ParamDoc::optional(
-                "acc_columns",
-                "[string]",
-                "[\"dv_x\", \"dv_y\", \"dv_z\"]",
-                "the compensated b-frame velocity increments",
-            ),
-            ParamDoc::optional("time", "string", "\"time\"", "the time column"),
-            ParamDoc::optional(
-                "latitude_deg",
-                "float",
-                "file metadata `latitude_deg`",
-                "site latitude",
-            )
-            .unit("deg"),
-            ParamDoc::optional(
-                "height_m",
-                "float",
-                "file metadata `height_m`, else 0 with a warning",
-                "site height, for gravity",
-            )
-            .unit("m"),
+            )],
+            setup::increment_param_docs(),
+            vec![
             ParamDoc::optional(
                 "initial_attitude",
                 "\"table\" | { roll_deg, pitch_deg, heading_deg }",
@@ -198,7 +173,9 @@ pub fn factory(step: Step) -> TypedFactory<VelocityStepParams> {
                 "the accelerometers' velocity random walk: a random walk of the velocity errors, field metadata `random_walk` (m/s/sqrt(s))",
             )
             .unit("ug/sqrt(Hz)"),
-        ],
+            ],
+        ]
+        .concat(),
         inputs: vec![PortDoc::new(
             "in",
             "a step recording after `compensate`: b-frame increments, time and the turntable angles; schema metadata `sample_rate_hz`",
@@ -222,12 +199,7 @@ pub fn factory(step: Step) -> TypedFactory<VelocityStepParams> {
             |n| parameter(n).map(|(q, _)| q),
             &mut errors,
         );
-        if p.columns.len() != 3 || p.acc_columns.len() != 3 {
-            errors.push(ParamError::new(
-                "columns",
-                "needs three gyro and three accelerometer increment columns",
-            ));
-        }
+        setup::check_increment_params(&p.columns, &p.acc_columns, p.latitude_deg, &mut errors);
         let initial = match parse_initial(&p.initial_attitude) {
             Ok(e) => e,
             Err(e) => {
