@@ -24,6 +24,7 @@ use sagnac_engine::diagnostic::{Diagnostic, did_you_mean};
 use sagnac_engine::fan_in_run::validate_fan_in;
 use sagnac_engine::runner::{RunFailure, RunRequest, prepare, run};
 use sagnac_engine::shard::Shard;
+use sagnac_engine::store;
 
 /// Exit code of a run that failed.
 const EXIT_FAILED: u8 = 1;
@@ -254,11 +255,14 @@ fn parse_sets(sets: &[String]) -> Result<Vec<(String, String)>, ExitCode> {
         .collect()
 }
 
-/// Expands globs in `--input` arguments; a pattern matching nothing is an error.
+/// Expands globs in `--input` arguments; a pattern matching nothing is an error. Object-store
+/// URLs (`s3://bucket/runs/*.parquet`) are listed in their store.
 fn expand_inputs(inputs: &[String]) -> Result<Vec<PathBuf>, String> {
     let mut out = Vec::new();
     for i in inputs {
-        if i.contains(['*', '?', '[']) {
+        if store::is_remote(i) {
+            out.extend(expand_remote(i)?);
+        } else if i.contains(['*', '?', '[']) {
             let paths = glob::glob(i).map_err(|e| format!("invalid glob `{i}`: {e}"))?;
             let mut matched: Vec<PathBuf> = paths
                 .filter_map(Result::ok)
@@ -278,6 +282,36 @@ fn expand_inputs(inputs: &[String]) -> Result<Vec<PathBuf>, String> {
         }
     }
     Ok(out)
+}
+
+fn expand_remote(input: &str) -> Result<Vec<PathBuf>, String> {
+    let url = store::ObjectUrl::parse(input)?;
+    if url.key.contains(['*', '?', '[']) {
+        let matched = store::glob(input)?;
+        if matched.is_empty() {
+            return Err(format!("`--input {input}` matches no object"));
+        }
+        Ok(matched
+            .into_iter()
+            .map(|u| PathBuf::from(u.to_string()))
+            .collect())
+    } else if store::exists(&url)? {
+        Ok(vec![PathBuf::from(input)])
+    } else {
+        Err(format!("input object {input} does not exist"))
+    }
+}
+
+/// What this process exchanged with object stores, when it did (on stderr).
+fn print_store_traffic() {
+    let t = store::traffic();
+    if t.get_requests + t.put_requests == 0 {
+        return;
+    }
+    eprintln!(
+        "object storage: fetched {} bytes in {} requests, stored {} bytes in {} requests",
+        t.bytes_fetched, t.get_requests, t.bytes_stored, t.put_requests
+    );
 }
 
 fn cmd_run(
@@ -316,7 +350,9 @@ fn cmd_run(
         shard,
     };
     let progress = progress::TerminalProgress::new(timings);
-    match run(&req, registry, &progress) {
+    let outcome = run(&req, registry, &progress);
+    print_store_traffic();
+    match outcome {
         Ok(report) => {
             progress.finish();
             let failed = report.failed_files();
@@ -352,7 +388,9 @@ fn cmd_run(
 }
 
 fn cmd_merge(out: &std::path::Path, format: Format) -> ExitCode {
-    match sagnac_engine::shard::merge(out) {
+    let merged = sagnac_engine::shard::merge(out);
+    print_store_traffic();
+    match merged {
         Ok(merged) => {
             let files = merged.summary["files"].as_array().map_or(0, Vec::len);
             match format {
@@ -402,8 +440,19 @@ fn cmd_validate(
         Err(code) => return code,
     };
     if let Some(i) = input {
-        if !i.is_file() {
-            eprintln!("error: input file {} does not exist", i.display());
+        let found = match store::remote_url(i) {
+            None => i
+                .is_file()
+                .then_some(())
+                .ok_or_else(|| format!("input file {} does not exist", i.display())),
+            Some(url) => url.and_then(|u| store::exists(&u)).and_then(|found| {
+                found
+                    .then_some(())
+                    .ok_or_else(|| format!("input object {} does not exist", i.display()))
+            }),
+        };
+        if let Err(e) = found {
+            eprintln!("error: {e}");
             return ExitCode::from(EXIT_INVALID);
         }
         sets.retain(|(k, _)| k != "input");

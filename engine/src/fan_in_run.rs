@@ -16,10 +16,11 @@ use crate::fan_in::{
     INPUT_PROBE, OnFailure, check, gather_config, is_whole_result, per_file_config,
 };
 use crate::gather::{GatheredFactory, GatheredSlots, gather_tables, gathered_schema};
-use crate::output::{StagingDir, write_json, write_results};
+use crate::output::{write_json, write_results};
 use crate::plan::{PlannedPipeline, plan_pipeline};
 use crate::plugin::with_pipeline_plugins;
 use crate::registry::Registry;
+use crate::results_dir::ResultsDir;
 use crate::runner::{
     FailureRecorder, FileOutcome, RunFailure, RunReport, RunRequest, batch_dir_names, thread_pool,
     with_input,
@@ -347,7 +348,7 @@ pub fn run_fan_in(
     let fan_in = planned.config.fan_in.clone().expect("a fan-in pipeline");
     let settings = planned.config.settings.clone();
     let pool = thread_pool(req.threads.unwrap_or(settings.threads))?;
-    let staging = StagingDir::create(&req.out).map_err(RunFailure::Failed)?;
+    let staging = ResultsDir::create(&req.out).map_err(RunFailure::Failed)?;
 
     // The per-file parts: every worker thread takes the next file when it is done with one, so
     // at most one file per thread is in flight; a failure under "stop" starts no more.
@@ -369,7 +370,7 @@ pub fn run_fan_in(
                     p,
                     &req.inputs,
                     settings.batch_rows,
-                    Some(&staging.path.join(&file.source)),
+                    Some(&staging.path().join(&file.source)),
                     &recorder,
                 )
                 .map_err(|e| e.to_string()),
@@ -380,7 +381,7 @@ pub fn run_fan_in(
                 notes.clone_from(&o.notes);
             } else {
                 // Its result files (plots) are not results of the run.
-                let _ = std::fs::remove_dir_all(staging.path.join(&file.source));
+                let _ = std::fs::remove_dir_all(staging.path().join(&file.source));
                 if fan_in.on_failure == OnFailure::Stop {
                     stop.store(true, Ordering::SeqCst);
                 }
@@ -459,7 +460,7 @@ pub fn run_fan_in(
                 plan,
                 &req.inputs,
                 settings.batch_rows,
-                Some(&staging.path),
+                Some(staging.path()),
                 progress,
             )
             .map_err(|e| RunFailure::Failed(e.to_string()))?;
@@ -473,7 +474,7 @@ pub fn run_fan_in(
             Some(o)
         }
     };
-    let summary_results = write_results(&staging.path, &results).map_err(RunFailure::Failed)?;
+    let summary_results = write_results(staging.path(), &results).map_err(RunFailure::Failed)?;
 
     // Per file, what the report and the summary say of it.
     let files: Vec<FileOutcome> = planned
@@ -523,7 +524,7 @@ pub fn run_fan_in(
         "warnings": warnings,
         "notes": notes,
     });
-    write_json(&staging.path.join("summary.json"), &summary).map_err(RunFailure::Failed)?;
+    write_json(&staging.path().join("summary.json"), &summary).map_err(RunFailure::Failed)?;
     let mut outputs: Vec<RunOutput> = runs
         .into_iter()
         .flatten()

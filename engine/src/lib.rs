@@ -21,10 +21,12 @@ pub mod plan;
 pub mod plugin;
 pub mod registry;
 pub mod repeat;
+pub mod results_dir;
 pub mod runner;
 pub mod schema;
 pub mod shard;
 pub mod stage;
+pub mod store;
 pub mod table;
 
 pub use config::{PipelineConfig, StageParams};

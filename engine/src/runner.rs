@@ -15,10 +15,11 @@ use crate::config::{PipelineConfig, UnsetVars, load_pipeline};
 use crate::diagnostic::Diagnostics;
 use crate::exec::{Progress, RunOutput, execute_into};
 use crate::fan_in_run::run_fan_in;
-use crate::output::{StagingDir, write_json, write_results};
+use crate::output::{write_json, write_results};
 use crate::plan::{PlannedPipeline, plan_pipeline};
 use crate::plugin::with_pipeline_plugins;
 use crate::registry::Registry;
+use crate::results_dir::ResultsDir;
 use crate::shard::Shard;
 use crate::stage::CreateCtx;
 use crate::table::Table;
@@ -157,9 +158,9 @@ pub fn run(
 
     if req.inputs.len() <= 1 && req.shard.is_none() {
         let planned = planned.map_err(RunFailure::Invalid)?;
-        let staging = StagingDir::create(&req.out).map_err(RunFailure::Failed)?;
+        let staging = ResultsDir::create(&req.out).map_err(RunFailure::Failed)?;
         let (mut output, results) = pool
-            .install(|| run_planned(&planned, &req.inputs, &staging.path, progress))
+            .install(|| run_planned(&planned, &req.inputs, staging.path(), progress))
             .map_err(RunFailure::Failed)?;
         let summary = json!({
             "pipeline": pipeline_name,
@@ -168,7 +169,7 @@ pub fn run(
             "warnings": output.warnings,
             "notes": output.notes,
         });
-        write_json(&staging.path.join("summary.json"), &summary).map_err(RunFailure::Failed)?;
+        write_json(&staging.path().join("summary.json"), &summary).map_err(RunFailure::Failed)?;
         output
             .commit_files()
             .map_err(|e| RunFailure::Failed(e.to_string()))?;
@@ -218,7 +219,7 @@ pub fn run(
             )
         }
     };
-    let staging = StagingDir::create(&out).map_err(RunFailure::Failed)?;
+    let staging = ResultsDir::create(&out).map_err(RunFailure::Failed)?;
     let outcomes: Vec<(FileOutcome, Value, Option<RunOutput>)> = pool.install(|| {
         inputs
             .par_iter()
@@ -233,7 +234,7 @@ pub fn run(
                     run_planned(
                         &planned,
                         std::slice::from_ref(input),
-                        &staging.path.join(dir),
+                        &staging.path().join(dir),
                         &before_failure,
                     )
                 };
@@ -256,7 +257,7 @@ pub fn run(
                         (outcome, entry, Some(output))
                     }
                     Err(e) => {
-                        let _ = std::fs::remove_dir_all(staging.path.join(dir));
+                        let _ = std::fs::remove_dir_all(staging.path().join(dir));
                         let (warnings, notes) = before_failure.take();
                         let entry = json!({
                             "input": input.display().to_string(),
@@ -290,7 +291,7 @@ pub fn run(
     if let Some(shard) = shard {
         summary["shard"] = shard;
     }
-    write_json(&staging.path.join("summary.json"), &summary).map_err(RunFailure::Failed)?;
+    write_json(&staging.path().join("summary.json"), &summary).map_err(RunFailure::Failed)?;
     for o in &mut outputs {
         o.commit_files()
             .map_err(|e| RunFailure::Failed(e.to_string()))?;

@@ -9,6 +9,7 @@ use std::path::{Path, PathBuf};
 use serde_json::{Value, json};
 
 use crate::output::write_json;
+use crate::store::{ObjectUrl, SUMMARY, bucket, commit_moves, remote_url};
 
 /// One shard of N.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -33,6 +34,12 @@ impl Shard {
     /// The positions in a sorted list of `len` inputs that are this shard's.
     pub fn select(self, len: usize) -> Vec<usize> {
         (self.index..len).step_by(self.count).collect()
+    }
+
+    /// The shard a result directory name `shard-K-of-N` names.
+    pub fn from_dir_name(name: &str) -> Option<Self> {
+        let (k, n) = name.strip_prefix("shard-")?.split_once("-of-")?;
+        Self::parse(&format!("{k}/{n}")).ok()
     }
 
     /// The shard's result directory under `OUT`.
@@ -64,38 +71,106 @@ pub struct Merged {
 /// must be there and finished (its `summary.json` is written last, so a shard killed halfway
 /// has none); a missing one is an error naming the shard numbers, and nothing is moved.
 pub fn merge(out: &Path) -> Result<Merged, String> {
+    if let Some(url) = remote_url(out) {
+        return merge_remote(&url?);
+    }
     let entries = std::fs::read_dir(out).map_err(|e| format!("{}: {e}", out.display()))?;
     let mut found: Vec<(Shard, PathBuf)> = Vec::new();
     for e in entries.flatten() {
         let name = e.file_name().to_string_lossy().to_string();
-        let Some(rest) = name.strip_prefix("shard-") else {
-            continue;
-        };
-        let Some((k, n)) = rest.split_once("-of-") else {
-            continue;
-        };
-        if let Ok(s) = Shard::parse(&format!("{k}/{n}")) {
+        if let Some(s) = Shard::from_dir_name(&name) {
             found.push((s, e.path()));
         }
     }
-    let Some(count) = found.iter().map(|(s, _)| s.count).max() else {
-        return Err(format!(
-            "{} holds no shard directories (shard-K-of-N)",
-            out.display()
-        ));
-    };
-    if let Some((s, _)) = found.iter().find(|(s, _)| s.count != count) {
-        return Err(format!(
-            "{} holds shards of {} and of {count}: merge the shards of one run",
-            out.display(),
-            s.count
-        ));
-    }
+    let count = shard_count(found.iter().map(|(s, _)| *s), &out.display().to_string())?;
     let mut summaries: Vec<Option<Value>> = vec![None; count];
     for (s, dir) in &found {
         let text = std::fs::read_to_string(dir.join("summary.json")).ok();
         summaries[s.index] = text.and_then(|t| serde_json::from_str(&t).ok());
     }
+    let merged = gather_summaries(summaries).map_err(|e| format!("{}: {e}", out.display()))?;
+    // Everything checked: move the per-file directories up, then write the summary last.
+    for (s, dir) in &found {
+        for e in std::fs::read_dir(dir).map_err(|e| format!("{}: {e}", dir.display()))? {
+            let e = e.map_err(|e| format!("{}: {e}", dir.display()))?;
+            if e.path().is_dir() {
+                let target = out.join(e.file_name());
+                if target.exists() {
+                    std::fs::remove_dir_all(&target)
+                        .map_err(|err| format!("{}: {err}", target.display()))?;
+                }
+                std::fs::rename(e.path(), &target)
+                    .map_err(|err| format!("shard {}: {}: {err}", s.index, target.display()))?;
+            }
+        }
+    }
+    write_json(&out.join("summary.json"), &merged.summary)?;
+    for (_, dir) in &found {
+        let _ = std::fs::remove_dir_all(dir);
+    }
+    Ok(merged)
+}
+
+/// [`merge`] of shards under an object-store prefix: the per-file objects are copied up, the
+/// summary written last, and the shard prefixes removed only then (a merge killed halfway
+/// can be run again).
+fn merge_remote(out: &ObjectUrl) -> Result<Merged, String> {
+    let b = bucket(out)?;
+    let objects = b.list(&out.key)?;
+    // (shard, key relative to the shard's prefix, full key)
+    let mut parts: Vec<(Shard, String, String)> = Vec::new();
+    for (key, _) in &objects {
+        let rel = ObjectUrl {
+            key: key.clone(),
+            ..out.clone()
+        }
+        .strip_prefix(out)
+        .unwrap_or_default();
+        let Some((dir, rest)) = rel.split_once('/') else {
+            continue;
+        };
+        if let Some(s) = Shard::from_dir_name(dir) {
+            parts.push((s, rest.to_owned(), key.clone()));
+        }
+    }
+    let count = shard_count(parts.iter().map(|(s, _, _)| *s), &out.to_string())?;
+    let mut summaries: Vec<Option<Value>> = vec![None; count];
+    for (s, rest, key) in &parts {
+        if rest == SUMMARY {
+            let bytes = b.get(key)?;
+            summaries[s.index] = serde_json::from_slice(&bytes).ok();
+        }
+    }
+    let merged = gather_summaries(summaries).map_err(|e| format!("{out}: {e}"))?;
+    let moves: Vec<(String, String)> = parts
+        .iter()
+        .filter(|(_, rest, _)| rest.contains('/'))
+        .map(|(_, rest, key)| (key.clone(), out.join(rest).key))
+        .collect();
+    let sources: Vec<String> = parts.iter().map(|(_, _, key)| key.clone()).collect();
+    let text = serde_json::to_string_pretty(&merged.summary).map_err(|e| e.to_string())? + "\n";
+    commit_moves(out, &moves, text.as_bytes(), &sources)?;
+    Ok(merged)
+}
+
+/// The number of shards the found ones are of; they must all be of one run.
+fn shard_count(found: impl Iterator<Item = Shard>, shown: &str) -> Result<usize, String> {
+    let found: Vec<Shard> = found.collect();
+    let Some(count) = found.iter().map(|s| s.count).max() else {
+        return Err(format!("{shown} holds no shard directories (shard-K-of-N)"));
+    };
+    if let Some(s) = found.iter().find(|s| s.count != count) {
+        return Err(format!(
+            "{shown} holds shards of {} and of {count}: merge the shards of one run",
+            s.count
+        ));
+    }
+    Ok(count)
+}
+
+/// The merged summary from every shard's (`None` for a shard missing or unfinished).
+fn gather_summaries(summaries: Vec<Option<Value>>) -> Result<Merged, String> {
+    let count = summaries.len();
     let missing: Vec<String> = (0..count)
         .filter(|&k| summaries[k].is_none())
         .map(|k| k.to_string())
@@ -146,26 +221,7 @@ pub fn merge(out: &Path) -> Result<Merged, String> {
         }
         files.push(entry);
     }
-    // Everything checked: move the per-file directories up, then write the summary last.
-    for (s, dir) in &found {
-        for e in std::fs::read_dir(dir).map_err(|e| format!("{}: {e}", dir.display()))? {
-            let e = e.map_err(|e| format!("{}: {e}", dir.display()))?;
-            if e.path().is_dir() {
-                let target = out.join(e.file_name());
-                if target.exists() {
-                    std::fs::remove_dir_all(&target)
-                        .map_err(|err| format!("{}: {err}", target.display()))?;
-                }
-                std::fs::rename(e.path(), &target)
-                    .map_err(|err| format!("shard {}: {}: {err}", s.index, target.display()))?;
-            }
-        }
-    }
     let summary = json!({ "pipeline": first["pipeline"], "files": files });
-    write_json(&out.join("summary.json"), &summary)?;
-    for (_, dir) in &found {
-        let _ = std::fs::remove_dir_all(dir);
-    }
     Ok(Merged { summary, failed })
 }
 

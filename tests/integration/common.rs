@@ -23,6 +23,29 @@ pub fn sagnac(dir: &Path, args: &[&str]) -> Output {
     }
 }
 
+/// Runs `sagnac` with `args` in `dir` with exactly these object-store settings: every
+/// `AWS_*` and `SAGNAC_STORE_*` variable of the test's own environment is removed first.
+pub fn sagnac_with_env(dir: &Path, args: &[&str], env: &[(&str, &str)]) -> Output {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_sagnac"));
+    for (k, _) in std::env::vars_os() {
+        let k = k.to_string_lossy();
+        if k.starts_with("AWS_") || k.starts_with("SAGNAC_STORE_") {
+            cmd.env_remove(k.as_ref());
+        }
+    }
+    let out = cmd
+        .args(args)
+        .envs(env.iter().copied())
+        .current_dir(dir)
+        .output()
+        .expect("run sagnac");
+    Output {
+        code: out.status.code().unwrap_or(-1),
+        stdout: String::from_utf8_lossy(&out.stdout).into_owned(),
+        stderr: String::from_utf8_lossy(&out.stderr).into_owned(),
+    }
+}
+
 /// Writes `text` to `dir/name` and returns the path.
 pub fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
     let p = dir.join(name);

@@ -16,6 +16,7 @@ mod compare_modes;
 mod fan_in;
 mod navigate;
 mod navigation_check;
+mod object_store;
 mod plot;
 mod plugins;
 mod robust_arw_study;

@@ -63,6 +63,12 @@ fn merged_shards_equal_one_run_over_all_files() {
     assert_eq!(merged, serde_json::from_str::<Value>(&o.stdout).unwrap());
     // The same entries, figures bit for bit, in the same order, and the same directories.
     assert_eq!(merged["files"], single["files"]);
+    // And the summary itself byte for byte: a number read back from a shard's summary and
+    // written again must not move by one unit in the last place.
+    assert_eq!(
+        std::fs::read(dir.path().join("out/summary.json")).unwrap(),
+        std::fs::read(dir.path().join("single/summary.json")).unwrap()
+    );
     for stem in ["a", "b", "c", "d", "e"] {
         assert!(dir.path().join(format!("out/{stem}/fit.parquet")).is_file());
     }

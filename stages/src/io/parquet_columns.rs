@@ -8,8 +8,7 @@
 //! the next batch) at once, and the many small tasks keep both cores busy to the end, where
 //! whole row groups (4 in a 5-hour file) leave one core idle while the other finishes.
 
-use std::fs::File;
-use std::path::Path;
+use super::input_file::Chunks;
 
 use arrow::array::{Array, ArrayData, ArrayRef, make_array};
 use arrow::buffer::MutableBuffer;
@@ -35,7 +34,7 @@ pub enum WholeColumnsError {
 /// # Panics
 /// If `roots` and `types` differ in length or a type has no fixed width.
 pub fn decode_whole_columns(
-    path: &Path,
+    chunks: &Chunks,
     metadata: &ArrowReaderMetadata,
     roots: &[usize],
     types: &[DataType],
@@ -70,7 +69,9 @@ pub fn decode_whole_columns(
     tasks
         .into_par_iter()
         .map(|(c, g, stretch)| {
-            decode_chunk(path, metadata, roots[c], g, widths[c], batch_rows, stretch)
+            decode_chunk(
+                chunks, metadata, roots[c], g, widths[c], batch_rows, stretch,
+            )
         })
         .collect::<Result<(), _>>()?;
     Ok(buffers
@@ -89,7 +90,7 @@ pub fn decode_whole_columns(
 
 /// Decodes one column chunk into `out` (its rows' bytes).
 fn decode_chunk(
-    path: &Path,
+    chunks: &Chunks,
     metadata: &ArrowReaderMetadata,
     root: usize,
     group: usize,
@@ -99,8 +100,8 @@ fn decode_chunk(
 ) -> Result<(), WholeColumnsError> {
     let fail =
         |e: &dyn std::fmt::Display| WholeColumnsError::Read(format!("row group {group}: {e}"));
-    // Each task has its own file handle: clones of one handle share a cursor.
-    let file = File::open(path).map_err(|e| fail(&e))?;
+    // Each task has its own reader: clones of one file handle share a cursor.
+    let file = chunks.reader().map_err(|e| fail(&e))?;
     let mask = ProjectionMask::roots(metadata.parquet_schema(), [root]);
     let reader = ParquetRecordBatchReaderBuilder::new_with_metadata(file, metadata.clone())
         .with_projection(mask)
@@ -138,6 +139,8 @@ mod tests {
     use arrow::array::{Float64Array, Int32Array, Int64Array, RecordBatch};
     use arrow::datatypes::{Field, Schema};
     use parquet::arrow::arrow_reader::ArrowReaderOptions;
+    use std::fs::File;
+    use std::path::Path;
     use std::sync::Arc;
 
     use crate::io::testutil::write_parquet;
@@ -178,7 +181,7 @@ mod tests {
         assert_eq!(md.metadata().num_row_groups(), 4);
         // Only `c` and `a`, in that order.
         let cols = decode_whole_columns(
-            &path,
+            &Chunks::Local(path.clone()),
             &md,
             &[2, 0],
             &[DataType::Int32, DataType::Float64],
@@ -203,7 +206,14 @@ mod tests {
             &a[..]
         );
         // A nullable column without nulls is decoded too.
-        let cols = decode_whole_columns(&path, &md, &[1], &[DataType::Int64], 4096).unwrap();
+        let cols = decode_whole_columns(
+            &Chunks::Local(path.clone()),
+            &md,
+            &[1],
+            &[DataType::Int64],
+            4096,
+        )
+        .unwrap();
         assert_eq!(
             cols[0]
                 .as_any()
@@ -226,7 +236,13 @@ mod tests {
             RecordBatch::try_new(schema, vec![Arc::new(Float64Array::from(values))]).unwrap();
         write_parquet(&path, &batch, Some(40));
         let md = metadata(&path);
-        let got = decode_whole_columns(&path, &md, &[0], &[DataType::Float64], 16);
+        let got = decode_whole_columns(
+            &Chunks::Local(path.clone()),
+            &md,
+            &[0],
+            &[DataType::Float64],
+            16,
+        );
         assert!(matches!(got, Err(WholeColumnsError::Nulls)), "{got:?}");
     }
 }

@@ -6,8 +6,7 @@
 //! a reader reports what is wrong with a log, it never bridges it.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
-use std::fs::File;
-use std::io::{BufReader, Read as _};
+use std::io::{BufReader, Read};
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -29,6 +28,7 @@ use sagnac_engine::{
 use serde::Deserialize;
 
 use super::common::{extension, is_unset, show};
+use super::input_file::{ChunkSource, InputFile};
 use super::parquet_columns::{WholeColumnsError, decode_whole_columns};
 
 /// Rows of the time column used to estimate (or check) the sample rate.
@@ -136,6 +136,8 @@ pub struct ReadParams {
 pub struct ReadStage {
     params: ReadParams,
     path: PathBuf,
+    /// Where `path` is: on disk or in an object store.
+    input: InputFile,
     /// Validating without the input file: plan the default schema, open nothing.
     offline_default: bool,
 }
@@ -305,9 +307,12 @@ impl ReadStage {
             return Err(errors);
         }
         let offline_default = ctx.offline && is_unset(&params.path);
+        let path = PathBuf::from(&params.path);
+        let input = InputFile::new(&path).map_err(|e| vec![ParamError::new("path", e)])?;
         Ok(Self {
-            path: PathBuf::from(&params.path),
             params,
+            path,
+            input,
             offline_default,
         })
     }
@@ -323,11 +328,7 @@ impl ReadStage {
             Some("csv" | "txt") => return Ok(Kind::Csv),
             _ => {}
         }
-        let mut magic = [0u8; 4];
-        let is_parquet = File::open(&self.path)
-            .and_then(|mut f| f.read_exact(&mut magic))
-            .is_ok_and(|()| &magic == b"PAR1");
-        if is_parquet {
+        if self.input.starts_with_parquet_magic() {
             Ok(Kind::Parquet)
         } else {
             Err(PlanError::invalid(format!(
@@ -338,21 +339,37 @@ impl ReadStage {
         }
     }
 
-    fn open(&self) -> Result<File, PlanError> {
-        File::open(&self.path).map_err(|e| {
-            PlanError::invalid(format!("cannot open {}: {e}", show(&self.path)))
-                .at_param(Some("path"))
-        })
+    /// The file's bytes from the start (CSV).
+    fn stream(&self) -> Result<Box<dyn Read + Send>, PlanError> {
+        self.input.stream().map_err(|e| self.cannot_open(&e))
+    }
+
+    fn cannot_open(&self, e: &str) -> PlanError {
+        // A store's message already names the URL.
+        let message = if e.contains(&show(&self.path)) {
+            format!("cannot open {e}")
+        } else {
+            format!("cannot open {}: {e}", show(&self.path))
+        };
+        PlanError::invalid(message).at_param(Some("path"))
+    }
+
+    /// A reader of the file's Parquet pages of its own.
+    fn chunk_reader(&self) -> Result<ChunkSource, PlanError> {
+        self.input
+            .chunks()
+            .and_then(|c| c.reader().map_err(|e| e.to_string()))
+            .map_err(|e| self.cannot_open(&e))
     }
 
     /// Reads the file's schema (and, when needed, the first time steps) and maps it to the output.
     fn resolve(&self) -> Result<Source, PlanError> {
         let kind = self.kind()?;
-        let file = self.open()?;
         let (file_schema, parquet) = match kind {
             Kind::Parquet => {
+                let reader = self.chunk_reader()?;
                 let md =
-                    ArrowReaderMetadata::load(&file, ArrowReaderOptions::new()).map_err(|e| {
+                    ArrowReaderMetadata::load(&reader, ArrowReaderOptions::new()).map_err(|e| {
                         PlanError::invalid(format!(
                             "{} is not a readable Parquet file: {e}",
                             show(&self.path)
@@ -361,7 +378,7 @@ impl ReadStage {
                     })?;
                 (md.schema().clone(), Some(md))
             }
-            Kind::Csv => (self.csv_schema(file)?, None),
+            Kind::Csv => (self.csv_schema(self.stream()?)?, None),
         };
         let p = &self.params;
         let mut warnings = Vec::new();
@@ -554,7 +571,7 @@ impl ReadStage {
         })
     }
 
-    fn csv_schema(&self, file: File) -> Result<SchemaRef, PlanError> {
+    fn csv_schema(&self, file: impl Read) -> Result<SchemaRef, PlanError> {
         let (schema, _) = CsvFormat::default()
             .with_header(true)
             .infer_schema(BufReader::new(file), Some(CSV_INFER_ROWS))
@@ -582,8 +599,16 @@ impl ReadStage {
         };
         let batches: Vec<RecordBatch> = match (kind, parquet) {
             (Kind::Parquet, Some(md)) => {
+                // A remote file's first time chunk in one request (the run reads it again,
+                // from memory); the probe would otherwise fetch it page by page.
+                if md.metadata().num_row_groups() > 0 {
+                    self.input
+                        .chunks()
+                        .and_then(|c| c.prefetch(md, &[time_file], Some(&[0])))
+                        .map_err(|e| err(&e))?;
+                }
                 let mask = ProjectionMask::roots(md.parquet_schema(), [time_file]);
-                ParquetRecordBatchReaderBuilder::new_with_metadata(self.open()?, md.clone())
+                ParquetRecordBatchReaderBuilder::new_with_metadata(self.chunk_reader()?, md.clone())
                     .with_projection(mask)
                     .with_batch_size(RATE_PROBE_ROWS + 1)
                     .with_limit(RATE_PROBE_ROWS + 1)
@@ -597,7 +622,7 @@ impl ReadStage {
                     .with_header(true)
                     .with_batch_size(RATE_PROBE_ROWS + 1)
                     .with_projection(vec![time_file])
-                    .build(BufReader::new(self.open()?))
+                    .build(self.stream()?)
                     .map_err(|e| err(&e))?;
                 reader
                     .next()
@@ -682,14 +707,20 @@ impl ReadStage {
             .as_ref()
             .ok_or_else(|| StageError::Internal("parquet metadata missing".into()))?;
         let roots: Vec<usize> = decode.iter().map(|&k| src.file_index[k]).collect();
+        let chunks = self
+            .input
+            .chunks()
+            .and_then(|c| c.prefetch(md, &roots, None).map(|()| c))
+            .map_err(|e| StageError::io(show(&self.path), e))?;
         let mask = ProjectionMask::roots(md.parquet_schema(), roots);
         let groups = md.metadata().num_row_groups();
         let per_group: Vec<Vec<RecordBatch>> = (0..groups)
             .into_par_iter()
             .map(|g| -> Result<Vec<RecordBatch>, StageError> {
-                // Each row group has its own file handle: clones of one handle share a cursor.
-                let file =
-                    File::open(&self.path).map_err(|e| StageError::io(show(&self.path), e))?;
+                // Each row group has its own reader: clones of one file handle share a cursor.
+                let file = chunks
+                    .reader()
+                    .map_err(|e| StageError::io(show(&self.path), e))?;
                 ParquetRecordBatchReaderBuilder::new_with_metadata(file, md.clone())
                     .with_projection(mask.clone())
                     .with_row_groups(vec![g])
@@ -726,7 +757,12 @@ impl ReadStage {
             return Ok(None);
         }
         let roots: Vec<usize> = decode.iter().map(|&k| src.file_index[k]).collect();
-        match decode_whole_columns(&self.path, md, &roots, &types, batch_rows) {
+        let chunks = self
+            .input
+            .chunks()
+            .and_then(|c| c.prefetch(md, &roots, None).map(|()| c))
+            .map_err(|e| StageError::io(show(&self.path), e))?;
+        match decode_whole_columns(&chunks, md, &roots, &types, batch_rows) {
             Ok(columns) => {
                 let mut chunks: Vec<Vec<ArrayRef>> = vec![Vec::new(); src.schema.fields().len()];
                 for (&k, c) in decode.iter().zip(columns) {
@@ -747,12 +783,15 @@ impl ReadStage {
     ) -> Result<Vec<RecordBatch>, StageError> {
         let mut projection: Vec<usize> = decode.iter().map(|&k| src.file_index[k]).collect();
         projection.sort_unstable();
-        let file = File::open(&self.path).map_err(|e| StageError::io(show(&self.path), e))?;
+        let file = self
+            .input
+            .stream()
+            .map_err(|e| StageError::io(show(&self.path), e))?;
         arrow::csv::ReaderBuilder::new(src.file_schema.clone())
             .with_header(true)
             .with_batch_size(batch_rows)
             .with_projection(projection)
-            .build(BufReader::new(file))
+            .build(file)
             .and_then(Iterator::collect)
             .map_err(|e| StageError::io(show(&self.path), e))
     }
@@ -808,6 +847,8 @@ impl Stage for ReadStage {
                 by_column(&src, &decode, &raw)?
             }
         };
+        // Decoded: a remote file's fetched bytes can go.
+        self.input.release();
         let rows: usize = chunks[src.time].iter().map(Array::len).sum();
         if rows == 0 {
             return Err(StageError::data(format!(
@@ -1221,6 +1262,58 @@ mod tests {
         );
         assert_eq!(f64s(&t, "time")[39], 39.0 / 200.0);
         assert!(out.warnings.is_empty(), "{:?}", out.warnings);
+    }
+
+    #[test]
+    fn an_object_in_a_store_reads_as_the_file_on_disk_fetching_only_demanded_chunks() {
+        use sagnac_engine::store::{ObjectUrl, bucket, register_store, traffic};
+
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("rec.parquet");
+        write_parquet(&path, &recording(50_000, 200.0), Some(8_000));
+        let bytes = std::fs::read(&path).unwrap();
+        let url = ObjectUrl::parse("s3://read-stage-test/runs/rec.parquet").unwrap();
+        register_store(&url, Arc::new(object_store::memory::InMemory::new()));
+        bucket(&url)
+            .unwrap()
+            .put(&url.key, bytes.clone().into())
+            .unwrap();
+        let probe = |source: &str| {
+            format!(
+                "[stages.raw]\ntype = \"read\"\nparams = {{ path = {source:?} }}\n\
+                 [stages.p]\ntype = \"probe\"\ninputs = [\"raw\"]\nparams = {{ columns = [\"gyro_y\"] }}\n"
+            )
+        };
+        let local = run(dir.path(), &probe(&path.display().to_string()), &[]).unwrap();
+        let before = traffic();
+        let remote = run(dir.path(), &probe(&url.to_string()), &[]).unwrap();
+        let fetched = traffic().bytes_fetched - before.bytes_fetched;
+        assert_eq!(
+            result(&remote, "p").batches(),
+            result(&local, "p").batches()
+        );
+        assert_eq!(remote.warnings, local.warnings);
+
+        // The footer's request (the last 64 KiB) plus the chunks of time and gyro_y, each
+        // once, although planning and running both open the file.
+        let md = parquet::arrow::arrow_reader::ArrowReaderMetadata::load(
+            &std::fs::File::open(&path).unwrap(),
+            parquet::arrow::arrow_reader::ArrowReaderOptions::new(),
+        )
+        .unwrap();
+        assert_eq!(md.metadata().num_row_groups(), 7);
+        let demanded: u64 = super::super::input_file::chunk_ranges(&md, &[0, 2], None)
+            .iter()
+            .map(|r| r.end - r.start)
+            .sum();
+        let footer = 65_536.min(bytes.len() as u64);
+        assert!(fetched >= demanded, "{fetched} < {demanded}");
+        assert!(
+            fetched <= demanded + footer,
+            "fetched {fetched} of {} bytes; demanded {demanded}",
+            bytes.len()
+        );
+        assert!((fetched as f64) < 0.6 * bytes.len() as f64);
     }
 
     #[test]
