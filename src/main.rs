@@ -195,7 +195,7 @@ fn main() -> ExitCode {
             (threads, timings, shard.as_deref()),
             format,
         ),
-        Command::Merge { out, format } => cmd_merge(&out, format),
+        Command::Merge { out, format } => cmd_merge(&registry, &out, format),
         Command::Validate {
             pipeline,
             input,
@@ -387,8 +387,10 @@ fn cmd_run(
     }
 }
 
-fn cmd_merge(out: &std::path::Path, format: Format) -> ExitCode {
-    let merged = sagnac_engine::shard::merge(out);
+fn cmd_merge(registry: &Registry, out: &std::path::Path, format: Format) -> ExitCode {
+    let progress = progress::TerminalProgress::new(false);
+    let merged = sagnac_engine::shard::merge(out, registry, &progress);
+    progress.finish();
     print_store_traffic();
     match merged {
         Ok(merged) => {

@@ -29,6 +29,21 @@ pub struct RunOutput {
 }
 
 impl RunOutput {
+    /// The output of a run done elsewhere (a shard's stored per-file results), with no files
+    /// staged.
+    pub fn from_results(
+        results: Vec<(String, Table)>,
+        warnings: Vec<String>,
+        notes: Vec<String>,
+    ) -> Self {
+        Self {
+            results,
+            warnings,
+            notes,
+            staged: Vec::new(),
+        }
+    }
+
     /// Moves staged files into place.
     pub fn commit_files(&mut self) -> Result<(), RunError> {
         for (tmp, target) in self.staged.drain(..) {

@@ -337,66 +337,40 @@ struct FileRun {
     notes: Vec<String>,
 }
 
-/// Runs a fan-in pipeline as the request says.
+/// Where per-file results a shard stores for the gather live, under its directory.
+pub const PER_FILE_DIR: &str = ".per-file";
+
+/// Runs a fan-in pipeline as the request says. With `--shard K/N` only the per-file parts of
+/// the shard's files run, and their results are stored for [`merge_fan_in`].
 pub fn run_fan_in(
     req: &RunRequest,
     registry: &Registry,
     progress: &dyn Progress,
 ) -> Result<RunReport, RunFailure> {
-    let planned = plan_fan_in(&req.pipeline, &req.sets, &req.inputs, registry, false)
+    // A shard plans every file (footers only), as a single run would, so that its sources and
+    // its checks across the files are the same; it runs only its own.
+    let mut inputs = req.inputs.clone();
+    if req.shard.is_some() {
+        inputs.sort();
+    }
+    let planned = plan_fan_in(&req.pipeline, &req.sets, &inputs, registry, false)
         .map_err(RunFailure::Invalid)?;
     let fan_in = planned.config.fan_in.clone().expect("a fan-in pipeline");
     let settings = planned.config.settings.clone();
     let pool = thread_pool(req.threads.unwrap_or(settings.threads))?;
-    let staging = ResultsDir::create(&req.out).map_err(RunFailure::Failed)?;
-
-    // The per-file parts: every worker thread takes the next file when it is done with one, so
-    // at most one file per thread is in flight; a failure under "stop" starts no more.
-    let n = planned.files.len();
-    let runs: Vec<Mutex<Option<FileRun>>> = (0..n).map(|_| Mutex::new(None)).collect();
-    let next = AtomicUsize::new(0);
-    let stop = AtomicBool::new(false);
-    pool.broadcast(|_| {
-        while !stop.load(Ordering::SeqCst) {
-            let k = next.fetch_add(1, Ordering::SeqCst);
-            if k >= n {
-                break;
-            }
-            let file = &planned.files[k];
-            let recorder = FailureRecorder::new(progress);
-            let output = match &file.plan {
-                Err(e) => Err(e.trim_end().to_owned()),
-                Ok(p) => execute_into(
-                    p,
-                    &req.inputs,
-                    settings.batch_rows,
-                    Some(&staging.path().join(&file.source)),
-                    &recorder,
-                )
-                .map_err(|e| e.to_string()),
-            };
-            let (mut warnings, mut notes) = recorder.take();
-            if let Ok(o) = &output {
-                warnings.clone_from(&o.warnings);
-                notes.clone_from(&o.notes);
-            } else {
-                // Its result files (plots) are not results of the run.
-                let _ = std::fs::remove_dir_all(staging.path().join(&file.source));
-                if fan_in.on_failure == OnFailure::Stop {
-                    stop.store(true, Ordering::SeqCst);
-                }
-            }
-            *runs[k].lock().unwrap_or_else(PoisonError::into_inner) = Some(FileRun {
-                output,
-                warnings,
-                notes,
-            });
-        }
-    });
-    let runs: Vec<Option<FileRun>> = runs
-        .into_iter()
-        .map(|m| m.into_inner().unwrap_or_else(PoisonError::into_inner))
-        .collect();
+    let (out, selected) = match req.shard {
+        None => (req.out.clone(), (0..planned.files.len()).collect()),
+        Some(s) => (req.out.join(s.dir_name()), s.select(planned.files.len())),
+    };
+    let staging = ResultsDir::create(&out).map_err(RunFailure::Failed)?;
+    let runs = run_files(
+        &planned,
+        &selected,
+        &inputs,
+        staging.path(),
+        &pool,
+        progress,
+    );
     if fan_in.on_failure == OnFailure::Stop
         && let Some((f, r)) = planned
             .files
@@ -411,6 +385,299 @@ pub fn run_fan_in(
             f.shown()
         )));
     }
+    match req.shard {
+        Some(s) => store_shard(req, &planned, &inputs, &selected, runs, staging, s),
+        None => gather_and_commit(
+            &planned,
+            runs,
+            &Finish {
+                pipeline: req.pipeline.display().to_string(),
+                inputs: &inputs,
+            },
+            staging,
+            progress,
+        ),
+    }
+}
+
+/// Runs the per-file parts of files `selected`: every worker thread takes the next file when
+/// it is done with one, so at most one file per thread is in flight; a failure under "stop"
+/// starts no more. The others are `None`.
+fn run_files(
+    planned: &PlannedFanIn,
+    selected: &[usize],
+    inputs: &[PathBuf],
+    staging: &Path,
+    pool: &rayon::ThreadPool,
+    progress: &dyn Progress,
+) -> Vec<Option<FileRun>> {
+    let fan_in = planned.config.fan_in.as_ref().expect("a fan-in pipeline");
+    let batch_rows = planned.config.settings.batch_rows;
+    let n = planned.files.len();
+    let runs: Vec<Mutex<Option<FileRun>>> = (0..n).map(|_| Mutex::new(None)).collect();
+    let next = AtomicUsize::new(0);
+    let stop = AtomicBool::new(false);
+    pool.broadcast(|_| {
+        while !stop.load(Ordering::SeqCst) {
+            let j = next.fetch_add(1, Ordering::SeqCst);
+            let Some(&k) = selected.get(j) else {
+                break;
+            };
+            let file = &planned.files[k];
+            let recorder = FailureRecorder::new(progress);
+            let output = match &file.plan {
+                Err(e) => Err(e.trim_end().to_owned()),
+                Ok(p) => execute_into(
+                    p,
+                    inputs,
+                    batch_rows,
+                    Some(&staging.join(&file.source)),
+                    &recorder,
+                )
+                .map_err(|e| e.to_string()),
+            };
+            let (mut warnings, mut notes) = recorder.take();
+            if let Ok(o) = &output {
+                warnings.clone_from(&o.warnings);
+                notes.clone_from(&o.notes);
+            } else {
+                // Its result files (plots) are not results of the run.
+                let _ = std::fs::remove_dir_all(staging.join(&file.source));
+                if fan_in.on_failure == OnFailure::Stop {
+                    stop.store(true, Ordering::SeqCst);
+                }
+            }
+            *runs[k].lock().unwrap_or_else(PoisonError::into_inner) = Some(FileRun {
+                output,
+                warnings,
+                notes,
+            });
+        }
+    });
+    runs.into_iter()
+        .map(|m| m.into_inner().unwrap_or_else(PoisonError::into_inner))
+        .collect()
+}
+
+/// A file's entry in a summary.
+fn file_entry(f: &PlannedFile, r: Option<&FileRun>) -> Value {
+    let (status, error) = match r.map(|r| &r.output) {
+        None => ("not run", None),
+        Some(Ok(_)) => ("ok", None),
+        Some(Err(e)) => ("failed", Some(e.clone())),
+    };
+    json!({
+        "input": f.shown(),
+        "source": f.source,
+        "status": status,
+        "error": error,
+        "warnings": r.map(|r| r.warnings.clone()).unwrap_or_default(),
+        "notes": r.map(|r| r.notes.clone()).unwrap_or_default(),
+    })
+}
+
+/// A shard of a fan-in: its files' per-file results stored under `.per-file/<source>/` for
+/// the gather, their files (plots) under `<source>/`, and a summary that says how to plan
+/// the whole again (the pipeline file and `--set` values).
+fn store_shard(
+    req: &RunRequest,
+    planned: &PlannedFanIn,
+    inputs: &[PathBuf],
+    selected: &[usize],
+    runs: Vec<Option<FileRun>>,
+    staging: ResultsDir,
+    shard: crate::shard::Shard,
+) -> Result<RunReport, RunFailure> {
+    let mut entries = Vec::new();
+    let mut files = Vec::new();
+    for &k in selected {
+        let (f, r) = (&planned.files[k], runs[k].as_ref());
+        if let Some(Ok(o)) = r.map(|r| &r.output) {
+            write_results(
+                &staging.path().join(PER_FILE_DIR).join(&f.source),
+                &o.results,
+            )
+            .map_err(RunFailure::Failed)?;
+        }
+        entries.push(file_entry(f, r));
+        files.push(FileOutcome {
+            input: f.input.clone(),
+            outcome: match r.map(|r| &r.output) {
+                Some(Ok(_)) => Ok(Vec::new()),
+                Some(Err(e)) => Err(e.clone()),
+                None => Err("not run".to_owned()),
+            },
+            warnings: r.map(|r| r.warnings.clone()).unwrap_or_default(),
+            notes: r.map(|r| r.notes.clone()).unwrap_or_default(),
+        });
+    }
+    let pipeline_file = std::fs::canonicalize(&req.pipeline)
+        .unwrap_or_else(|_| req.pipeline.clone())
+        .display()
+        .to_string();
+    let summary = json!({
+        "pipeline": req.pipeline.display().to_string(),
+        "shard": shard.summary(inputs),
+        "fan_in": {
+            "pipeline_file": pipeline_file,
+            "sets": req.sets.iter().map(|(k, v)| json!([k, v])).collect::<Vec<_>>(),
+        },
+        "files": entries,
+    });
+    write_json(&staging.path().join("summary.json"), &summary).map_err(RunFailure::Failed)?;
+    for mut o in runs.into_iter().flatten().filter_map(|r| r.output.ok()) {
+        o.commit_files()
+            .map_err(|e| RunFailure::Failed(e.to_string()))?;
+    }
+    let out_dir = staging.commit().map_err(RunFailure::Failed)?;
+    Ok(RunReport {
+        summary,
+        files,
+        gathered: None,
+        out_dir,
+    })
+}
+
+/// The gather of a sharded fan-in run: the shards' stored per-file results (their result
+/// directories, local, by shard index) gathered as one run over all files gathers them, the
+/// gathering part run once, and everything committed to `out` as that run writes it.
+/// `first` is shard 0's summary, `entries` every file's entry in input order.
+pub fn merge_fan_in(
+    out: &Path,
+    first: &Value,
+    entries: &[Value],
+    shard_dirs: &[PathBuf],
+    registry: &Registry,
+    progress: &dyn Progress,
+) -> Result<RunReport, String> {
+    let given = first["pipeline"].as_str().unwrap_or_default().to_owned();
+    // The pipeline as the shards ran it; where it was, or where it is named from here.
+    let pipeline = first["fan_in"]["pipeline_file"]
+        .as_str()
+        .map(PathBuf::from)
+        .filter(|p| p.is_file())
+        .unwrap_or_else(|| PathBuf::from(&given));
+    let sets: Vec<(String, String)> = first["fan_in"]["sets"]
+        .as_array()
+        .into_iter()
+        .flatten()
+        .filter_map(|kv| Some((kv[0].as_str()?.to_owned(), kv[1].as_str()?.to_owned())))
+        .collect();
+    let inputs: Vec<PathBuf> = first["shard"]["inputs"]
+        .as_array()
+        .into_iter()
+        .flatten()
+        .filter_map(|i| i.as_str().map(PathBuf::from))
+        .collect();
+    let planned = plan_fan_in(&pipeline, &sets, &inputs, registry, false).map_err(|d| {
+        format!(
+            "planning {} again over the shards' inputs failed:\n{d}",
+            pipeline.display()
+        )
+    })?;
+    let count = shard_dirs.len();
+    let staging = ResultsDir::create(out)?;
+    let mut runs = Vec::with_capacity(planned.files.len());
+    for (k, f) in planned.files.iter().enumerate() {
+        let entry = &entries[k];
+        if entry["source"].as_str() != Some(f.source.as_str()) {
+            return Err(format!(
+                "input {}: shard {} stored it as `{}`, planned here as `{}`",
+                f.shown(),
+                k % count,
+                entry["source"],
+                f.source
+            ));
+        }
+        let dir = &shard_dirs[k % count];
+        let said = |key: &str| -> Vec<String> {
+            entry[key]
+                .as_array()
+                .into_iter()
+                .flatten()
+                .filter_map(|v| v.as_str().map(str::to_owned))
+                .collect()
+        };
+        let output = match entry["status"].as_str() {
+            Some("ok") => {
+                let stored = dir.join(PER_FILE_DIR).join(&f.source);
+                let results = planned
+                    .gathered
+                    .iter()
+                    .map(|g| {
+                        let path = stored.join(crate::output::result_file_name(&g.name));
+                        crate::output::read_parquet(&path)
+                            .map(|t| (g.name.clone(), t))
+                            .map_err(|e| format!("shard {}: {e}", k % count))
+                    })
+                    .collect::<Result<Vec<_>, _>>()?;
+                copy_dir(&dir.join(&f.source), &staging.path().join(&f.source))?;
+                Some(Ok(RunOutput::from_results(
+                    results,
+                    said("warnings"),
+                    said("notes"),
+                )))
+            }
+            Some("failed") => Some(Err(entry["error"].as_str().unwrap_or_default().to_owned())),
+            _ => None,
+        };
+        runs.push(output.map(|output| FileRun {
+            output,
+            warnings: said("warnings"),
+            notes: said("notes"),
+        }));
+    }
+    gather_and_commit(
+        &planned,
+        runs,
+        &Finish {
+            pipeline: given,
+            inputs: &inputs,
+        },
+        staging,
+        progress,
+    )
+    .map_err(|f| match f {
+        RunFailure::Invalid(d) => d.to_string(),
+        RunFailure::Failed(m) => m,
+    })
+}
+
+/// Copies the files under `from` (absent: nothing) to `to`.
+fn copy_dir(from: &Path, to: &Path) -> Result<(), String> {
+    if !from.is_dir() {
+        return Ok(());
+    }
+    std::fs::create_dir_all(to).map_err(|e| format!("{}: {e}", to.display()))?;
+    for e in std::fs::read_dir(from).map_err(|e| format!("{}: {e}", from.display()))? {
+        let e = e.map_err(|e| format!("{}: {e}", from.display()))?;
+        let target = to.join(e.file_name());
+        if e.path().is_dir() {
+            copy_dir(&e.path(), &target)?;
+        } else {
+            std::fs::copy(e.path(), &target)
+                .map_err(|err| format!("{}: {err}", target.display()))?;
+        }
+    }
+    Ok(())
+}
+
+/// What the summary of a whole fan-in says of where it came from.
+struct Finish<'a> {
+    pipeline: String,
+    inputs: &'a [PathBuf],
+}
+
+/// The gather of a fan-in whose per-file parts ran (here, or in shards): gathered results,
+/// the gathering part, the summary, the commit.
+fn gather_and_commit(
+    planned: &PlannedFanIn,
+    runs: Vec<Option<FileRun>>,
+    finish: &Finish,
+    staging: ResultsDir,
+    progress: &dyn Progress,
+) -> Result<RunReport, RunFailure> {
+    let settings = planned.config.settings.clone();
     let ok: Vec<(&PlannedFile, &RunOutput)> = planned
         .files
         .iter()
@@ -458,7 +725,7 @@ pub fn run_fan_in(
         Some((plan, stand_ins)) => {
             let mut o = execute_into(
                 plan,
-                &req.inputs,
+                finish.inputs,
                 settings.batch_rows,
                 Some(staging.path()),
                 progress,
@@ -495,30 +762,16 @@ pub fn run_fan_in(
     let entries: Vec<Value> = planned
         .files
         .iter()
-        .zip(files.iter().zip(&runs))
-        .map(|(f, (o, r))| {
-            let status = match (r, &o.outcome) {
-                (None, _) => "not run",
-                (Some(_), Ok(_)) => "ok",
-                (Some(_), Err(_)) => "failed",
-            };
-            json!({
-                "input": f.shown(),
-                "source": f.source,
-                "status": status,
-                "error": o.outcome.as_ref().err(),
-                "warnings": o.warnings,
-                "notes": o.notes,
-            })
-        })
+        .zip(&runs)
+        .map(|(f, r)| file_entry(f, r.as_ref()))
         .collect();
     let (warnings, notes) = gather_output
         .as_ref()
         .map(|o| (o.warnings.clone(), o.notes.clone()))
         .unwrap_or_default();
     let summary = json!({
-        "pipeline": req.pipeline.display().to_string(),
-        "inputs": req.inputs.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
+        "pipeline": finish.pipeline,
+        "inputs": finish.inputs.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
         "files": entries,
         "results": Value::Object(summary_results),
         "warnings": warnings,

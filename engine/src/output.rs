@@ -102,6 +102,22 @@ pub fn write_parquet(path: &Path, table: &Table) -> Result<(), String> {
     Ok(())
 }
 
+/// Reads a table [`write_parquet`] wrote (schema, units and metadata as they were), in one
+/// batch per row group.
+pub fn read_parquet(path: &Path) -> Result<Table, String> {
+    let file = File::open(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let builder = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
+        .map_err(|e| format!("{}: {e}", path.display()))?;
+    let schema = builder.schema().clone();
+    let rows = usize::try_from(builder.metadata().file_metadata().num_rows()).unwrap_or(0);
+    let batches = builder
+        .with_batch_size(rows.max(1))
+        .build()
+        .and_then(|r| r.collect::<Result<Vec<_>, _>>().map_err(Into::into))
+        .map_err(|e| format!("{}: {e}", path.display()))?;
+    Table::new(schema, batches).map_err(|e| format!("{}: {e}", path.display()))
+}
+
 /// File name of a result: `adev.parquet`, `sim.truth.parquet`.
 pub fn result_file_name(name: &str) -> String {
     format!("{name}.parquet")
@@ -120,7 +136,15 @@ impl StagingDir {
     /// previous sagnac output (no `summary.json` in it), so no user files are ever replaced.
     pub fn create(target: &Path) -> Result<Self, String> {
         if target.exists() {
-            let is_ours = target.join("summary.json").is_file();
+            // A finished result, or the shards of one (`--shard`) waiting for their merge.
+            let is_ours = target.join("summary.json").is_file()
+                || (target.is_dir()
+                    && std::fs::read_dir(target).is_ok_and(|d| {
+                        d.flatten().all(|e| {
+                            crate::shard::Shard::from_dir_name(&e.file_name().to_string_lossy())
+                                .is_some()
+                        })
+                    }));
             let empty =
                 target.is_dir() && std::fs::read_dir(target).is_ok_and(|mut d| d.next().is_none());
             if !is_ours && !empty {

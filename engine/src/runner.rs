@@ -137,13 +137,6 @@ pub fn run(
     if load_pipeline(&req.pipeline, &sets_for(req, first), UnsetVars::Error)
         .is_ok_and(|c| c.fan_in.is_some())
     {
-        if req.shard.is_some() {
-            return Err(RunFailure::Invalid(Diagnostics(vec![
-                crate::diagnostic::Diagnostic::new(
-                    "`--shard` does not yet split a pipeline with `[fan_in]`; run it without",
-                ),
-            ])));
-        }
         return run_fan_in(req, registry, progress);
     }
     // Plan the first (or only) file up front: a pipeline that is invalid for reasons that do

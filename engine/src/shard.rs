@@ -8,7 +8,10 @@ use std::path::{Path, PathBuf};
 
 use serde_json::{Value, json};
 
+use crate::exec::Progress;
+use crate::fan_in_run::merge_fan_in;
 use crate::output::write_json;
+use crate::registry::Registry;
 use crate::store::{ObjectUrl, SUMMARY, bucket, commit_moves, remote_url};
 
 /// One shard of N.
@@ -70,9 +73,13 @@ pub struct Merged {
 /// order of the sorted inputs, and the per-file result directories moved up. Every shard
 /// must be there and finished (its `summary.json` is written last, so a shard killed halfway
 /// has none); a missing one is an error naming the shard numbers, and nothing is moved.
-pub fn merge(out: &Path) -> Result<Merged, String> {
+///
+/// Shards of a pipeline with `[fan_in]` hold their files' per-file results; the merge gathers
+/// them and runs the gathering part once (planning the pipeline again over all inputs, with
+/// the shards' `--set` values), so `OUT` is what one run over all files writes.
+pub fn merge(out: &Path, registry: &Registry, progress: &dyn Progress) -> Result<Merged, String> {
     if let Some(url) = remote_url(out) {
-        return merge_remote(&url?);
+        return merge_remote(&url?, registry, progress);
     }
     let entries = std::fs::read_dir(out).map_err(|e| format!("{}: {e}", out.display()))?;
     let mut found: Vec<(Shard, PathBuf)> = Vec::new();
@@ -88,7 +95,20 @@ pub fn merge(out: &Path) -> Result<Merged, String> {
         let text = std::fs::read_to_string(dir.join("summary.json")).ok();
         summaries[s.index] = text.and_then(|t| serde_json::from_str(&t).ok());
     }
+    let fan_in = summaries
+        .iter()
+        .flatten()
+        .next()
+        .filter(|s| s.get("fan_in").is_some())
+        .cloned();
     let merged = gather_summaries(summaries).map_err(|e| format!("{}: {e}", out.display()))?;
+    if let Some(first) = fan_in {
+        let mut dirs = vec![PathBuf::new(); count];
+        for (s, dir) in &found {
+            dirs[s.index].clone_from(dir);
+        }
+        return merge_gathered(out, &first, merged, &dirs, registry, progress);
+    }
     // Everything checked: move the per-file directories up, then write the summary last.
     for (s, dir) in &found {
         for e in std::fs::read_dir(dir).map_err(|e| format!("{}: {e}", dir.display()))? {
@@ -114,7 +134,11 @@ pub fn merge(out: &Path) -> Result<Merged, String> {
 /// [`merge`] of shards under an object-store prefix: the per-file objects are copied up, the
 /// summary written last, and the shard prefixes removed only then (a merge killed halfway
 /// can be run again).
-fn merge_remote(out: &ObjectUrl) -> Result<Merged, String> {
+fn merge_remote(
+    out: &ObjectUrl,
+    registry: &Registry,
+    progress: &dyn Progress,
+) -> Result<Merged, String> {
     let b = bucket(out)?;
     let objects = b.list(&out.key)?;
     // (shard, key relative to the shard's prefix, full key)
@@ -141,7 +165,41 @@ fn merge_remote(out: &ObjectUrl) -> Result<Merged, String> {
             summaries[s.index] = serde_json::from_slice(&bytes).ok();
         }
     }
+    let fan_in = summaries
+        .iter()
+        .flatten()
+        .next()
+        .filter(|s| s.get("fan_in").is_some())
+        .cloned();
     let merged = gather_summaries(summaries).map_err(|e| format!("{out}: {e}"))?;
+    if let Some(first) = fan_in {
+        // The gather reads the shards' stored results: fetched into a local directory.
+        let nonce = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos());
+        let local = TempDir(
+            std::env::temp_dir().join(format!("sagnac-merge-{}-{nonce}", std::process::id())),
+        );
+        let dirs: Vec<PathBuf> = (0..count)
+            .map(|k| local.0.join(Shard { index: k, count }.dir_name()))
+            .collect();
+        for (s, rest, key) in &parts {
+            let path = dirs[s.index].join(rest);
+            if let Some(parent) = path.parent() {
+                std::fs::create_dir_all(parent)
+                    .map_err(|e| format!("{}: {e}", parent.display()))?;
+            }
+            std::fs::write(&path, b.get(key)?).map_err(|e| format!("{}: {e}", path.display()))?;
+        }
+        return merge_gathered(
+            &PathBuf::from(out.to_string()),
+            &first,
+            merged,
+            &dirs,
+            registry,
+            progress,
+        );
+    }
     let moves: Vec<(String, String)> = parts
         .iter()
         .filter(|(_, rest, _)| rest.contains('/'))
@@ -151,6 +209,36 @@ fn merge_remote(out: &ObjectUrl) -> Result<Merged, String> {
     let text = serde_json::to_string_pretty(&merged.summary).map_err(|e| e.to_string())? + "\n";
     commit_moves(out, &moves, text.as_bytes(), &sources)?;
     Ok(merged)
+}
+
+/// A local directory removed when dropped.
+struct TempDir(PathBuf);
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// The merge of a fan-in's shards (local directories by shard index): the gather, run once.
+fn merge_gathered(
+    out: &Path,
+    first: &Value,
+    merged: Merged,
+    dirs: &[PathBuf],
+    registry: &Registry,
+    progress: &dyn Progress,
+) -> Result<Merged, String> {
+    let entries = merged.summary["files"]
+        .as_array()
+        .cloned()
+        .unwrap_or_default();
+    let report = merge_fan_in(out, first, &entries, dirs, registry, progress)
+        .map_err(|e| format!("{}: {e}", out.display()))?;
+    Ok(Merged {
+        summary: report.summary,
+        failed: merged.failed,
+    })
 }
 
 /// The number of shards the found ones are of; they must all be of one run.

@@ -204,3 +204,68 @@ fn fan_in_mistakes_are_reported_before_running() {
     let o = sagnac(dir.path(), &["validate", good.to_str().unwrap()]);
     assert_eq!(o.code, 0, "{}", o.stderr);
 }
+
+/// Every file under `dir`, relative, with its bytes.
+fn tree(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut found = Vec::new();
+    let mut pending = vec![dir.to_path_buf()];
+    while let Some(d) = pending.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                pending.push(p);
+            } else {
+                let rel = p.strip_prefix(dir).unwrap().display().to_string();
+                found.push((rel, std::fs::read(&p).unwrap()));
+            }
+        }
+    }
+    found.sort();
+    found
+}
+
+#[test]
+fn a_fan_in_runs_in_shards_and_their_merge_is_the_one_run() {
+    let dir = tempfile::tempdir().unwrap();
+    recordings(dir.path());
+    simulated_recording(dir.path(), "d.parquet", &["duration_s=600", "seed=4"]);
+    write(dir.path(), "e.parquet", "not parquet");
+    let recipe = write(dir.path(), "fan.toml", &recipe_text());
+    let recipe = recipe.to_str().unwrap();
+    let continuing = ["--set", "on_failure=continue"];
+    let mut single = vec!["-i", "*.parquet", "-o", "single"];
+    single.extend_from_slice(&continuing);
+    let (code, _, err) = run(dir.path(), recipe, &single);
+    assert_eq!(code, 1, "e.parquet fails: {err}");
+
+    // Shards of 5 files: 0/2 takes a, c, e (e fails), 1/2 takes b, d.
+    for k in ["1/2", "0/2"] {
+        let mut args = vec!["-i", "*.parquet", "-o", "out", "--shard", k];
+        args.extend_from_slice(&continuing);
+        let (code, s, err) = run(dir.path(), recipe, &args);
+        assert!(code == 0 || (k == "0/2" && code == 1), "{k}: {err}");
+        assert!(s["fan_in"]["pipeline_file"].is_string(), "{s}");
+        if k == "1/2" {
+            // Before shard 0 is done there is nothing to merge.
+            let o = sagnac(dir.path(), &["merge", "out"]);
+            assert_eq!(o.code, 1);
+            assert!(o.stderr.contains("shard 0 of 2 missing"), "{}", o.stderr);
+        }
+    }
+    assert!(
+        dir.path()
+            .join("out/shard-0-of-2/.per-file/a/average.parquet")
+            .is_file(),
+        "a shard stores its per-file results for the gather"
+    );
+    let o = sagnac(dir.path(), &["merge", "out", "--format", "json"]);
+    assert_eq!(o.code, 1, "e.parquet failed: {}", o.stderr);
+    assert!(o.stderr.contains("e.parquet"), "{}", o.stderr);
+    // The gathered results, the plot over all files and the summary, byte for byte.
+    assert_eq!(
+        tree(&dir.path().join("out")),
+        tree(&dir.path().join("single"))
+    );
+    let merged: Value = serde_json::from_str(&o.stdout).unwrap();
+    assert_eq!(merged["results"]["average"].as_array().unwrap().len(), 40);
+}

@@ -539,3 +539,78 @@ fn a_failed_run_keeps_the_old_results_and_an_interrupted_commit_is_replaced() {
     assert_eq!(listing(&store, &format!("{prefix}/out")), committed);
     assert_eq!(store.get(&summary_key).unwrap(), first);
 }
+
+#[test]
+fn a_sharded_fan_in_in_the_store_merges_into_the_one_run() {
+    let Some(s3) = s3("a_sharded_fan_in_in_the_store_merges_into_the_one_run") else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let store = s3.store();
+    let prefix = S3::prefix("fan-in");
+    for (name, seed) in [("a", 1), ("b", 2), ("c", 3)] {
+        let file = format!("{name}.parquet");
+        simulated_recording(
+            dir.path(),
+            &file,
+            &["duration_s=600", &format!("seed={seed}")],
+        );
+        upload(
+            &store,
+            &format!("{prefix}/rec/{file}"),
+            &dir.path().join(&file),
+        );
+    }
+    // Per file: one-minute means; over all files: a plot of them by source.
+    let recipe = write(
+        dir.path(),
+        "fan.toml",
+        r#"version = 1
+[fan_in]
+per_file = ["read", "average"]
+[stages.read]
+type = "read"
+params = { path = "${input}" }
+[stages.average]
+type = "average"
+inputs = ["read"]
+params = { period_s = 60.0, columns = ["gyro_x"] }
+[stages.plot]
+type = "plot"
+inputs = ["average"]
+params = { file = "means", x = "time", facet = "source", layers = [{ y = "gyro_x" }], formats = ["svg"] }
+[results]
+keep = ["average"]
+"#,
+    );
+    let recipe = recipe.to_str().unwrap();
+    let input = s3.url(&format!("{prefix}/rec/*.parquet"));
+    let run = |out: &str, extra: &[&str]| {
+        let out = s3.url(&format!("{prefix}/{out}"));
+        let mut args = vec!["run", recipe, "-i", input.as_str(), "-o", out.as_str()];
+        args.extend_from_slice(extra);
+        sagnac_with_env(dir.path(), &args, &s3.env())
+    };
+    let o = run("single", &[]);
+    assert_eq!(o.code, 0, "{}", o.stderr);
+    for k in ["0/2", "1/2"] {
+        let o = run("sharded", &["--shard", k]);
+        assert_eq!(o.code, 0, "{k}: {}", o.stderr);
+    }
+    let o = sagnac_with_env(
+        dir.path(),
+        &["merge", &s3.url(&format!("{prefix}/sharded"))],
+        &s3.env(),
+    );
+    assert_eq!(o.code, 0, "{}", o.stderr);
+    let single = listing(&store, &format!("{prefix}/single"));
+    assert_eq!(listing(&store, &format!("{prefix}/sharded")), single);
+    assert!(single.contains(&"means.svg".to_owned()), "{single:?}");
+    for rel in &single {
+        assert_eq!(
+            store.get(&format!("{prefix}/sharded/{rel}")).unwrap(),
+            store.get(&format!("{prefix}/single/{rel}")).unwrap(),
+            "{rel}"
+        );
+    }
+}

@@ -32,7 +32,12 @@ pub fn check_target(out: &ObjectUrl) -> Result<(), String> {
         .collect();
     let ours = names.is_empty()
         || names.iter().any(|n| n == SUMMARY || n == INCOMPLETE)
-        || names.iter().all(|n| n.starts_with(TEMPORARY));
+        || names.iter().all(|n| {
+            // Interrupted uploads, or the shards of a result waiting for their merge.
+            n.starts_with(TEMPORARY)
+                || n.split_once('/')
+                    .is_some_and(|(d, _)| crate::shard::Shard::from_dir_name(d).is_some())
+        });
     if !ours {
         return Err(format!(
             "{out} holds objects and is not a sagnac result (no {SUMMARY}); choose another --out"
