@@ -188,3 +188,44 @@ fn a_run_shorter_than_the_largest_time_is_an_error_naming_it() {
     assert!(err.contains("short"), "{err}");
     assert!(!dir.path().join("out").exists());
 }
+
+/// Every file under `dir`, relative, with its bytes.
+fn tree(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut found = Vec::new();
+    let mut pending = vec![dir.to_path_buf()];
+    while let Some(d) = pending.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                pending.push(p);
+            } else {
+                let rel = p.strip_prefix(dir).unwrap().display().to_string();
+                found.push((rel, std::fs::read(&p).unwrap()));
+            }
+        }
+    }
+    found.sort();
+    found
+}
+
+#[test]
+fn the_experiment_in_three_shards_merges_into_the_one_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let names = ["r1.parquet", "r2.parquet", "r3.parquet", "r4.parquet"];
+    runs(dir.path(), &names, &[]);
+    let (code, _, err) = run_recipe(dir.path(), "r*.parquet", &[]);
+    assert_eq!(code, 0, "{err}");
+    std::fs::rename(dir.path().join("out"), dir.path().join("single")).unwrap();
+    for k in ["2/3", "0/3", "1/3"] {
+        let (code, _, err) = run_recipe(dir.path(), "r*.parquet", &["--shard", k]);
+        assert_eq!(code, 0, "{k}: {err}");
+    }
+    let o = sagnac(dir.path(), &["merge", "out"]);
+    assert_eq!(o.code, 0, "{}", o.stderr);
+    // The spread, the fits (bootstrap included), the gathered headings, the plot and the
+    // summary, byte for byte.
+    assert_eq!(
+        tree(&dir.path().join("out")),
+        tree(&dir.path().join("single"))
+    );
+}
