@@ -12,8 +12,6 @@
 //! (`sagnac inspect --help`).
 
 use std::collections::{BTreeMap, BTreeSet};
-use std::fs::File;
-use std::io::Read as _;
 use std::path::Path;
 use std::process::ExitCode;
 
@@ -21,6 +19,7 @@ use parquet::arrow::arrow_reader::{ArrowReaderMetadata, ArrowReaderOptions};
 use sagnac_engine::schema::{SAMPLE_RATE_KEY, sample_rate, unit_of};
 use sagnac_engine::stage::CtxSinks;
 use sagnac_engine::{CreateCtx, ExecCtx, Stage, Table};
+use sagnac_stages::io::input_file::InputFile;
 use sagnac_stages::io::read::{OnGap, ReadFormat, ReadParams, ReadStage};
 use sagnac_stages::kernels::angle::unwrap;
 use sagnac_stages::kernels::delay::{MIN_RATE_CHANGE_DEG_S, Observability, delay_observability};
@@ -163,13 +162,27 @@ struct AngleColumn {
 fn inspect(req: &Request) -> Result<Value, Failure> {
     let path = req.file;
     let shown = path.display().to_string();
-    if !path.exists() {
-        return Err(Failure::invalid(format!(
-            "input file {shown} does not exist"
-        )));
-    }
-    if !path.is_file() {
-        return Err(Failure::invalid(format!("{shown} is not a file")));
+    let input = InputFile::new(path).map_err(Failure::invalid)?;
+    match &input {
+        InputFile::Remote(url) => match sagnac_engine::store::exists(url) {
+            Ok(true) => {}
+            Ok(false) => {
+                return Err(Failure::invalid(format!(
+                    "input object {shown} does not exist"
+                )));
+            }
+            Err(e) => return Err(Failure::invalid(e)),
+        },
+        InputFile::Local(_) => {
+            if !path.exists() {
+                return Err(Failure::invalid(format!(
+                    "input file {shown} does not exist"
+                )));
+            }
+            if !path.is_file() {
+                return Err(Failure::invalid(format!("{shown} is not a file")));
+            }
+        }
     }
     let (time_name, time_given) = req.time;
     let params = ReadParams {
@@ -221,9 +234,9 @@ fn inspect(req: &Request) -> Result<Value, Failure> {
         f
     })?;
     let schema = plan.outputs[0].clone();
-    let is_parquet = starts_with_parquet_magic(path);
+    let is_parquet = input.starts_with_parquet_magic();
     let file_metadata = if is_parquet {
-        parquet_metadata(path)?
+        parquet_metadata(&input, &shown)?
     } else {
         BTreeMap::new()
     };
@@ -354,19 +367,12 @@ fn analyse<'a>(
     }))
 }
 
-/// True when the file starts with the Parquet magic bytes.
-fn starts_with_parquet_magic(path: &Path) -> bool {
-    let mut magic = [0u8; 4];
-    File::open(path)
-        .and_then(|mut f| f.read_exact(&mut magic))
-        .is_ok_and(|()| &magic == b"PAR1")
-}
-
 /// The file's key-value metadata as `read` sees it (from the footer).
-fn parquet_metadata(path: &Path) -> Result<BTreeMap<String, String>, Failure> {
-    let shown = path.display();
-    let file =
-        File::open(path).map_err(|e| Failure::failed(format!("cannot open {shown}: {e}")))?;
+fn parquet_metadata(input: &InputFile, shown: &str) -> Result<BTreeMap<String, String>, Failure> {
+    let file = input
+        .chunks()
+        .and_then(|c| c.reader().map_err(|e| e.to_string()))
+        .map_err(|e| Failure::failed(format!("cannot open {shown}: {e}")))?;
     let md = ArrowReaderMetadata::load(&file, ArrowReaderOptions::new())
         .map_err(|e| Failure::failed(format!("{shown} is not a readable Parquet file: {e}")))?;
     Ok(md

@@ -213,6 +213,58 @@ fn a_batch_from_the_store_to_the_store_equals_the_local_run() {
         assert!(r["input"].as_str().unwrap().starts_with("s3://"));
     }
 
+    // `inspect` and `validate --input` read the object's footer (and inspect its time and
+    // angle columns), as they read the file.
+    let object = s3.url(&format!("{prefix}/rec/a.parquet"));
+    let o = sagnac_with_env(
+        dir.path(),
+        &["inspect", &object, "--format", "json"],
+        &s3.env(),
+    );
+    assert_eq!(o.code, 0, "{}", o.stderr);
+    let local = sagnac(
+        dir.path(),
+        &["inspect", "rec/a.parquet", "--format", "json"],
+    );
+    let mut remote_report = json(o.stdout.as_bytes());
+    remote_report["file"] = Value::Null;
+    let mut local_report = json(local.stdout.as_bytes());
+    local_report["file"] = Value::Null;
+    assert_eq!(remote_report, local_report);
+    let o = sagnac_with_env(
+        dir.path(),
+        &["validate", &recipe, "--input", &object],
+        &s3.env(),
+    );
+    assert_eq!(o.code, 0, "{}", o.stderr);
+
+    // `read_table` takes a result table from the store.
+    let table_recipe = write(
+        dir.path(),
+        "table.toml",
+        "version = 1\n[stages.fit]\ntype = \"read_table\"\nparams = { path = \"${fit}\" }\n",
+    );
+    let fit = format!("fit={}", s3.url(&format!("{prefix}/out/a/fit.parquet")));
+    let o = sagnac_with_env(
+        dir.path(),
+        &[
+            "run",
+            table_recipe.to_str().unwrap(),
+            "--set",
+            &fit,
+            "-o",
+            "table",
+            "--format",
+            "json",
+        ],
+        &s3.env(),
+    );
+    assert_eq!(o.code, 0, "{}", o.stderr);
+    assert_eq!(
+        json(o.stdout.as_bytes())["results"]["fit"],
+        local_summary["files"][0]["results"]["fit"]
+    );
+
     // CSV is streamed from the store, with the same figures as from disk.
     simulated_recording(dir.path(), "d.csv", &["duration_s=600", "seed=4"]);
     upload(

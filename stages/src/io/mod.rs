@@ -1,7 +1,7 @@
 //! Sources and sinks: recordings in Parquet and CSV, tables to files, and the simulator.
 
 pub(crate) mod common;
-mod input_file;
+pub mod input_file;
 mod parquet_columns;
 pub mod read;
 pub mod read_table;

@@ -5,7 +5,6 @@
 //! metadata are the file's.
 
 use std::collections::BTreeMap;
-use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -18,6 +17,7 @@ use sagnac_engine::{
 use serde::Deserialize;
 
 use super::common::is_unset;
+use super::input_file::{ChunkSource, InputFile};
 
 /// Rows read at most: a result table, not a recording (`read` is for those).
 const MAX_ROWS: i64 = 10_000_000;
@@ -95,17 +95,30 @@ pub fn factory() -> TypedFactory<ReadTableParams> {
 }
 
 impl ReadTable {
-    fn builder(&self) -> Result<ParquetRecordBatchReaderBuilder<File>, String> {
+    /// A reader of the whole table (from an object store: its chunks fetched together).
+    fn builder(&self) -> Result<ParquetRecordBatchReaderBuilder<ChunkSource>, String> {
         let shown = self.path.display();
-        let file = File::open(&self.path).map_err(|e| format!("cannot open {shown}: {e}"))?;
-        ParquetRecordBatchReaderBuilder::try_new(file)
-            .map_err(|e| format!("{shown} is not a readable Parquet file: {e}"))
+        let input = InputFile::new(&self.path)?;
+        let chunks = input.chunks().map_err(|e| format!("cannot open {e}"))?;
+        let file = chunks
+            .reader()
+            .map_err(|e| format!("cannot open {shown}: {e}"))?;
+        let builder = ParquetRecordBatchReaderBuilder::try_new(file)
+            .map_err(|e| format!("{shown} is not a readable Parquet file: {e}"))?;
+        let roots: Vec<usize> = (0..builder.schema().fields().len()).collect();
+        let md = parquet::arrow::arrow_reader::ArrowReaderMetadata::try_new(
+            builder.metadata().clone(),
+            parquet::arrow::arrow_reader::ArrowReaderOptions::new(),
+        )
+        .map_err(|e| e.to_string())?;
+        chunks.prefetch(&md, &roots, None)?;
+        Ok(builder)
     }
 }
 
 fn read_whole(
     path: &Path,
-    builder: ParquetRecordBatchReaderBuilder<File>,
+    builder: ParquetRecordBatchReaderBuilder<ChunkSource>,
 ) -> Result<Table, String> {
     let schema = builder.schema().clone();
     let reader = builder.build().map_err(|e| e.to_string())?;
@@ -170,9 +183,12 @@ impl Stage for ReadTable {
 
     fn run(&self, _inputs: &[Table], _ctx: &ExecCtx) -> Result<Vec<Table>, StageError> {
         let builder = self.builder().map_err(StageError::data)?;
-        Ok(vec![
-            read_whole(&self.path, builder).map_err(StageError::data)?,
-        ])
+        let table = read_whole(&self.path, builder).map_err(StageError::data)?;
+        // A remote table's fetched bytes can go.
+        if let Ok(input) = InputFile::new(&self.path) {
+            input.release();
+        }
+        Ok(vec![table])
     }
 }
 
