@@ -4,7 +4,7 @@
 # against the same file on local disk. Prints the bytes fetched (sagnac's own count, checked
 # against the server's log of ranges) beside the compressed size of the column chunks the
 # recipe demands (time, gyro_x, gyro_y, gyro_z; read off the footer with pyarrow), their
-# ratio, and the median wall time of RUNS runs of each and its ratio.
+# ratio, the median wall time of RUNS runs of each and its ratio, and their peak memory.
 #
 #   benches/object_store.sh [RUNS]     (default 5; builds the release binary first; needs
 #                                       moto[server], boto3 and pyarrow from PyPI)
@@ -44,15 +44,17 @@ s3.upload_file(path, os.environ["SAGNAC_TEST_S3_BUCKET"], "bench/rec.parquet")
 PY
 remote="s3://$SAGNAC_TEST_S3_BUCKET/bench/rec.parquet"
 median_of() { printf '%s\n' "$@" | sort -g | sed -n "$(( ($# + 1) / 2 ))p"; }
-measure() { # input out -> seconds (stderr kept in $work/err)
-  /usr/bin/time -f '%e' -o "$work/time" "$bin" run pipelines/arw_dithered.toml \
+measure() { # input out -> "seconds peak_kib" (stderr kept in $work/err)
+  /usr/bin/time -f '%e %M' -o "$work/time" "$bin" run pipelines/arw_dithered.toml \
     --input "$1" --out "$2" --format json >/dev/null 2>"$work/err"
   cat "$work/time"
 }
-local_times=(); remote_times=()
+local_times=(); remote_times=(); local_peak=0; remote_peak=0
 for i in $(seq "$runs"); do
-  local_times+=("$(measure "$work/rec.parquet" "$work/out-local")")
-  remote_times+=("$(measure "$remote" "$work/out-remote")")
+  read -r s m < <(measure "$work/rec.parquet" "$work/out-local")
+  local_times+=("$s"); local_peak=$(( m > local_peak ? m : local_peak ))
+  read -r s m < <(measure "$remote" "$work/out-remote")
+  remote_times+=("$s"); remote_peak=$(( m > remote_peak ? m : remote_peak ))
 done
 cmp <(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["results"])' "$work/out-local/summary.json") \
     <(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["results"])' "$work/out-remote/summary.json") \
@@ -65,3 +67,4 @@ lm=$(median_of "${local_times[@]}"); rm_=$(median_of "${remote_times[@]}")
 echo "wall, local file: median $lm s (all: ${local_times[*]})"
 echo "wall, object store: median $rm_ s (all: ${remote_times[*]})"
 echo "object store / local: $(echo "$rm_ / $lm" | bc -l | cut -c1-5)x"
+echo "peak RSS: local $((local_peak / 1024)) MiB, object store $((remote_peak / 1024)) MiB"

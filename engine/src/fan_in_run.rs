@@ -525,11 +525,14 @@ fn store_shard(
         "files": entries,
     });
     write_json(&staging.path().join("summary.json"), &summary).map_err(RunFailure::Failed)?;
-    for mut o in runs.into_iter().flatten().filter_map(|r| r.output.ok()) {
-        o.commit_files()
-            .map_err(|e| RunFailure::Failed(e.to_string()))?;
-    }
-    let out_dir = staging.commit().map_err(RunFailure::Failed)?;
+    let mut outputs: Vec<RunOutput> = runs
+        .into_iter()
+        .flatten()
+        .filter_map(|r| r.output.ok())
+        .collect();
+    let out_dir = staging
+        .commit_with(&mut outputs)
+        .map_err(RunFailure::Failed)?;
     Ok(RunReport {
         summary,
         files,
@@ -784,11 +787,9 @@ fn gather_and_commit(
         .filter_map(|r| r.output.ok())
         .collect();
     outputs.extend(gather_output.take());
-    for o in &mut outputs {
-        o.commit_files()
-            .map_err(|e| RunFailure::Failed(e.to_string()))?;
-    }
-    let out_dir = staging.commit().map_err(RunFailure::Failed)?;
+    let out_dir = staging
+        .commit_with(&mut outputs)
+        .map_err(RunFailure::Failed)?;
 
     Ok(RunReport {
         summary,

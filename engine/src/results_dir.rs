@@ -4,6 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
+use crate::exec::RunOutput;
 use crate::output::StagingDir;
 use crate::store::{ObjectUrl, check_target, publish, remote_url};
 
@@ -51,6 +52,18 @@ impl ResultsDir {
     /// The local directory the run writes into.
     pub fn path(&self) -> &Path {
         &self.staging.path
+    }
+
+    /// Moves the files the runs' stages staged (plots) into place, then commits: the end of
+    /// every run.
+    pub fn commit_with<'a>(
+        self,
+        outputs: impl IntoIterator<Item = &'a mut RunOutput>,
+    ) -> Result<PathBuf, String> {
+        for o in outputs {
+            o.commit_files().map_err(|e| e.to_string())?;
+        }
+        self.commit()
     }
 
     /// Puts the results in place: renamed locally, or published to the store (the local

@@ -163,10 +163,9 @@ pub fn run(
             "notes": output.notes,
         });
         write_json(&staging.path().join("summary.json"), &summary).map_err(RunFailure::Failed)?;
-        output
-            .commit_files()
-            .map_err(|e| RunFailure::Failed(e.to_string()))?;
-        let out_dir = staging.commit().map_err(RunFailure::Failed)?;
+        let out_dir = staging
+            .commit_with([&mut output])
+            .map_err(RunFailure::Failed)?;
         let files = vec![FileOutcome {
             input: req.inputs.first().cloned(),
             outcome: Ok(std::mem::take(&mut output.results)),
@@ -285,11 +284,9 @@ pub fn run(
         summary["shard"] = shard;
     }
     write_json(&staging.path().join("summary.json"), &summary).map_err(RunFailure::Failed)?;
-    for o in &mut outputs {
-        o.commit_files()
-            .map_err(|e| RunFailure::Failed(e.to_string()))?;
-    }
-    let out_dir = staging.commit().map_err(RunFailure::Failed)?;
+    let out_dir = staging
+        .commit_with(&mut outputs)
+        .map_err(RunFailure::Failed)?;
     Ok(RunReport {
         summary,
         files,

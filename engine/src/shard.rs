@@ -95,12 +95,7 @@ pub fn merge(out: &Path, registry: &Registry, progress: &dyn Progress) -> Result
         let text = std::fs::read_to_string(dir.join("summary.json")).ok();
         summaries[s.index] = text.and_then(|t| serde_json::from_str(&t).ok());
     }
-    let fan_in = summaries
-        .iter()
-        .flatten()
-        .next()
-        .filter(|s| s.get("fan_in").is_some())
-        .cloned();
+    let fan_in = fan_in_summary(&summaries);
     let merged = gather_summaries(summaries).map_err(|e| format!("{}: {e}", out.display()))?;
     if let Some(first) = fan_in {
         let mut dirs = vec![PathBuf::new(); count];
@@ -165,12 +160,7 @@ fn merge_remote(
             summaries[s.index] = serde_json::from_slice(&bytes).ok();
         }
     }
-    let fan_in = summaries
-        .iter()
-        .flatten()
-        .next()
-        .filter(|s| s.get("fan_in").is_some())
-        .cloned();
+    let fan_in = fan_in_summary(&summaries);
     let merged = gather_summaries(summaries).map_err(|e| format!("{out}: {e}"))?;
     if let Some(first) = fan_in {
         // The gather reads the shards' stored results: fetched into a local directory.
@@ -209,6 +199,16 @@ fn merge_remote(
     let text = serde_json::to_string_pretty(&merged.summary).map_err(|e| e.to_string())? + "\n";
     commit_moves(out, &moves, text.as_bytes(), &sources)?;
     Ok(merged)
+}
+
+/// The first shard's summary when the shards are of a fan-in (the gather is the merge's).
+fn fan_in_summary(summaries: &[Option<Value>]) -> Option<Value> {
+    summaries
+        .iter()
+        .flatten()
+        .next()
+        .filter(|s| s.get("fan_in").is_some())
+        .cloned()
 }
 
 /// A local directory removed when dropped.

@@ -8,7 +8,7 @@ use std::path::Path;
 
 use serde_json::Value;
 
-use super::common::{recipe_path, sagnac};
+use super::common::{recipe_path, sagnac, tree};
 
 /// Short alignment runs (5 min after the rest) with every error but the noise off.
 fn runs(dir: &Path, names: &[&str], extra: &[&str]) {
@@ -187,25 +187,6 @@ fn a_run_shorter_than_the_largest_time_is_an_error_naming_it() {
     assert_eq!(code, 1, "{err}");
     assert!(err.contains("short"), "{err}");
     assert!(!dir.path().join("out").exists());
-}
-
-/// Every file under `dir`, relative, with its bytes.
-fn tree(dir: &Path) -> Vec<(String, Vec<u8>)> {
-    let mut found = Vec::new();
-    let mut pending = vec![dir.to_path_buf()];
-    while let Some(d) = pending.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                pending.push(p);
-            } else {
-                let rel = p.strip_prefix(dir).unwrap().display().to_string();
-                found.push((rel, std::fs::read(&p).unwrap()));
-            }
-        }
-    }
-    found.sort();
-    found
 }
 
 #[test]

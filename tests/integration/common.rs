@@ -11,16 +11,40 @@ pub struct Output {
 
 /// Runs `sagnac` with `args` in `dir`.
 pub fn sagnac(dir: &Path, args: &[&str]) -> Output {
-    let out = Command::new(env!("CARGO_BIN_EXE_sagnac"))
-        .args(args)
-        .current_dir(dir)
-        .output()
-        .expect("run sagnac");
+    output_of(
+        Command::new(env!("CARGO_BIN_EXE_sagnac"))
+            .args(args)
+            .current_dir(dir),
+    )
+}
+
+fn output_of(cmd: &mut Command) -> Output {
+    let out = cmd.output().expect("run sagnac");
     Output {
         code: out.status.code().unwrap_or(-1),
         stdout: String::from_utf8_lossy(&out.stdout).into_owned(),
         stderr: String::from_utf8_lossy(&out.stderr).into_owned(),
     }
+}
+
+/// Every file under `dir`, by its path relative to `dir`, with its bytes: two result
+/// directories compared whole.
+pub fn tree(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut found = Vec::new();
+    let mut pending = vec![dir.to_path_buf()];
+    while let Some(d) = pending.pop() {
+        for e in std::fs::read_dir(&d).expect("read a directory") {
+            let p = e.expect("a directory entry").path();
+            if p.is_dir() {
+                pending.push(p);
+            } else {
+                let rel = p.strip_prefix(dir).unwrap().display().to_string();
+                found.push((rel, std::fs::read(&p).expect("read a file")));
+            }
+        }
+    }
+    found.sort();
+    found
 }
 
 /// Runs `sagnac` with `args` in `dir` with exactly these object-store settings: every
@@ -33,17 +57,7 @@ pub fn sagnac_with_env(dir: &Path, args: &[&str], env: &[(&str, &str)]) -> Outpu
             cmd.env_remove(k.as_ref());
         }
     }
-    let out = cmd
-        .args(args)
-        .envs(env.iter().copied())
-        .current_dir(dir)
-        .output()
-        .expect("run sagnac");
-    Output {
-        code: out.status.code().unwrap_or(-1),
-        stdout: String::from_utf8_lossy(&out.stdout).into_owned(),
-        stderr: String::from_utf8_lossy(&out.stderr).into_owned(),
-    }
+    output_of(cmd.args(args).envs(env.iter().copied()).current_dir(dir))
 }
 
 /// Writes `text` to `dir/name` and returns the path.

@@ -5,7 +5,7 @@ use std::path::Path;
 
 use serde_json::Value;
 
-use super::common::{sagnac, simulated_recording, write};
+use super::common::{sagnac, simulated_recording, tree, write};
 
 /// 60-s averages of a gyro.
 const PER_FILE: &str = r#"
@@ -203,25 +203,6 @@ fn fan_in_mistakes_are_reported_before_running() {
     assert!(o.stdout.contains("source, time [s]"), "{}", o.stdout);
     let o = sagnac(dir.path(), &["validate", good.to_str().unwrap()]);
     assert_eq!(o.code, 0, "{}", o.stderr);
-}
-
-/// Every file under `dir`, relative, with its bytes.
-fn tree(dir: &Path) -> Vec<(String, Vec<u8>)> {
-    let mut found = Vec::new();
-    let mut pending = vec![dir.to_path_buf()];
-    while let Some(d) = pending.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                pending.push(p);
-            } else {
-                let rel = p.strip_prefix(dir).unwrap().display().to_string();
-                found.push((rel, std::fs::read(&p).unwrap()));
-            }
-        }
-    }
-    found.sort();
-    found
 }
 
 #[test]

@@ -8,6 +8,7 @@
 //! Local paths never come here: everything that is not a `scheme://` URL behaves as before.
 
 mod client;
+mod errors;
 mod object_file;
 mod publish;
 mod url;
