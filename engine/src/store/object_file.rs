@@ -14,7 +14,7 @@ use parquet::file::reader::{ChunkReader, Length};
 use super::client::{Bucket, bucket};
 use super::url::ObjectUrl;
 
-/// Bytes fetched with the footer: Parquet footers of recordings are a few KiB; a larger one
+/// Bytes fetched with the footer: Parquet footers of narrow tables are a few KiB; a larger one
 /// costs one more request.
 const FOOTER_GUESS: u64 = 64 * 1024;
 

@@ -126,7 +126,7 @@ mod tests {
         assert!(ObjectUrl::parse("s3://b/a/../c").is_err());
         assert!(ObjectUrl::parse("ftp://b/k").is_err());
         assert!(is_remote("S3://b/k") && is_remote("gs://b/k"));
-        assert!(!is_remote("recordings/a.parquet") && !is_remote("C:\\data\\a.parquet"));
+        assert!(!is_remote("data/a.parquet") && !is_remote("C:\\data\\a.parquet"));
         assert!(!is_remote("file://x"), "file URLs are not object storage");
     }
 
