@@ -275,13 +275,26 @@ fn expand_inputs(inputs: &[String]) -> Result<Vec<PathBuf>, String> {
             out.extend(matched);
         } else {
             let p = PathBuf::from(i);
-            if !p.is_file() {
-                return Err(format!("input file {} does not exist", p.display()));
-            }
+            check_input_exists(&p)?;
             out.push(p);
         }
     }
     Ok(out)
+}
+
+/// An input named without a glob must be there: a file, or an object in its store.
+fn check_input_exists(input: &std::path::Path) -> Result<(), String> {
+    let found = match store::remote_url(input) {
+        None => input.is_file(),
+        Some(url) => store::exists(&url?)?,
+    };
+    if found {
+        Ok(())
+    } else if store::is_remote_path(input) {
+        Err(format!("input object {} does not exist", input.display()))
+    } else {
+        Err(format!("input file {} does not exist", input.display()))
+    }
 }
 
 fn expand_remote(input: &str) -> Result<Vec<PathBuf>, String> {
@@ -295,10 +308,10 @@ fn expand_remote(input: &str) -> Result<Vec<PathBuf>, String> {
             .into_iter()
             .map(|u| PathBuf::from(u.to_string()))
             .collect())
-    } else if store::exists(&url)? {
-        Ok(vec![PathBuf::from(input)])
     } else {
-        Err(format!("input object {input} does not exist"))
+        let p = PathBuf::from(input);
+        check_input_exists(&p)?;
+        Ok(vec![p])
     }
 }
 
@@ -442,18 +455,7 @@ fn cmd_validate(
         Err(code) => return code,
     };
     if let Some(i) = input {
-        let found = match store::remote_url(i) {
-            None => i
-                .is_file()
-                .then_some(())
-                .ok_or_else(|| format!("input file {} does not exist", i.display())),
-            Some(url) => url.and_then(|u| store::exists(&u)).and_then(|found| {
-                found
-                    .then_some(())
-                    .ok_or_else(|| format!("input object {} does not exist", i.display()))
-            }),
-        };
-        if let Err(e) = found {
+        if let Err(e) = check_input_exists(i) {
             eprintln!("error: {e}");
             return ExitCode::from(EXIT_INVALID);
         }

@@ -476,6 +476,20 @@ fn file_entry(f: &PlannedFile, r: Option<&FileRun>) -> Value {
     })
 }
 
+/// A file's outcome in the report (its per-file results are gathered, not its own).
+fn file_outcome(f: &PlannedFile, r: Option<&FileRun>) -> FileOutcome {
+    FileOutcome {
+        input: f.input.clone(),
+        outcome: match r.map(|r| &r.output) {
+            Some(Ok(_)) => Ok(Vec::new()),
+            Some(Err(e)) => Err(e.clone()),
+            None => Err("not run".to_owned()),
+        },
+        warnings: r.map(|r| r.warnings.clone()).unwrap_or_default(),
+        notes: r.map(|r| r.notes.clone()).unwrap_or_default(),
+    }
+}
+
 /// A shard of a fan-in: its files' per-file results stored under `.per-file/<source>/` for
 /// the gather, their files (plots) under `<source>/`, and a summary that says how to plan
 /// the whole again (the pipeline file and `--set` values).
@@ -500,16 +514,7 @@ fn store_shard(
             .map_err(RunFailure::Failed)?;
         }
         entries.push(file_entry(f, r));
-        files.push(FileOutcome {
-            input: f.input.clone(),
-            outcome: match r.map(|r| &r.output) {
-                Some(Ok(_)) => Ok(Vec::new()),
-                Some(Err(e)) => Err(e.clone()),
-                None => Err("not run".to_owned()),
-            },
-            warnings: r.map(|r| r.warnings.clone()).unwrap_or_default(),
-            notes: r.map(|r| r.notes.clone()).unwrap_or_default(),
-        });
+        files.push(file_outcome(f, r));
     }
     let pipeline_file = std::fs::canonicalize(&req.pipeline)
         .unwrap_or_else(|_| req.pipeline.clone())
@@ -751,16 +756,7 @@ fn gather_and_commit(
         .files
         .iter()
         .zip(&runs)
-        .map(|(f, r)| FileOutcome {
-            input: f.input.clone(),
-            outcome: match r.as_ref().map(|r| &r.output) {
-                Some(Ok(_)) => Ok(Vec::new()),
-                Some(Err(e)) => Err(e.clone()),
-                None => Err("not run".to_owned()),
-            },
-            warnings: r.as_ref().map(|r| r.warnings.clone()).unwrap_or_default(),
-            notes: r.as_ref().map(|r| r.notes.clone()).unwrap_or_default(),
-        })
+        .map(|(f, r)| file_outcome(f, r.as_ref()))
         .collect();
     let entries: Vec<Value> = planned
         .files

@@ -123,6 +123,36 @@ pub fn result_file_name(name: &str) -> String {
     format!("{name}.parquet")
 }
 
+/// `<process id>-<nanoseconds>`: a name for a temporary directory or prefix that no other
+/// process (nor this one earlier) chose.
+pub fn unique_suffix() -> String {
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos());
+    format!("{}-{nanos}", std::process::id())
+}
+
+/// A local temporary directory `<system temp>/<prefix><unique suffix>`, removed with
+/// everything in it when dropped (it is created by whoever writes into it).
+#[derive(Debug)]
+pub struct TempDir(PathBuf);
+
+impl TempDir {
+    pub fn new(prefix: &str) -> Self {
+        Self(std::env::temp_dir().join(format!("{prefix}{}", unique_suffix())))
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
 /// A directory being written; it appears at `target` only on [`StagingDir::commit`].
 #[derive(Debug)]
 pub struct StagingDir {

@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use crate::exec::RunOutput;
-use crate::output::StagingDir;
+use crate::output::{StagingDir, TempDir};
 use crate::store::{ObjectUrl, check_target, publish, remote_url};
 
 /// A results directory being written.
@@ -18,8 +18,8 @@ pub struct ResultsDir {
 #[derive(Debug)]
 struct Remote {
     url: ObjectUrl,
-    /// The local temporary directory holding the staging directory.
-    root: PathBuf,
+    /// The local temporary directory holding the staging directory, removed with it.
+    _root: TempDir,
 }
 
 impl ResultsDir {
@@ -35,15 +35,11 @@ impl ResultsDir {
             Some(url) => {
                 let url = url?;
                 check_target(&url)?;
-                let nonce = std::time::SystemTime::now()
-                    .duration_since(std::time::UNIX_EPOCH)
-                    .map_or(0, |d| d.as_nanos());
-                let root = std::env::temp_dir()
-                    .join(format!("sagnac-results-{}-{nonce}", std::process::id()));
-                let staging = StagingDir::create(&root.join("out"))?;
+                let root = TempDir::new("sagnac-results-");
+                let staging = StagingDir::create(&root.path().join("out"))?;
                 Ok(Self {
                     staging,
-                    remote: Some(Remote { url, root }),
+                    remote: Some(Remote { url, _root: root }),
                 })
             }
         }
@@ -78,11 +74,5 @@ impl ResultsDir {
                 .and_then(|local| publish(&local, &remote.url))
                 .map(|()| PathBuf::from(remote.url.to_string())),
         }
-    }
-}
-
-impl Drop for Remote {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.root);
     }
 }

@@ -10,7 +10,7 @@ use serde_json::{Value, json};
 
 use crate::exec::Progress;
 use crate::fan_in_run::merge_fan_in;
-use crate::output::write_json;
+use crate::output::{TempDir, write_json};
 use crate::registry::Registry;
 use crate::store::{ObjectUrl, SUMMARY, bucket, commit_moves, remote_url};
 
@@ -163,17 +163,13 @@ fn merge_remote(
     let fan_in = fan_in_summary(&summaries);
     let merged = gather_summaries(summaries).map_err(|e| format!("{out}: {e}"))?;
     if let Some(first) = fan_in {
-        // The gather reads the shards' stored results: fetched into a local directory.
-        let nonce = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.as_nanos());
-        let local = TempDir(
-            std::env::temp_dir().join(format!("sagnac-merge-{}-{nonce}", std::process::id())),
-        );
+        // The gather reads the shards' stored results and files: fetched into a local
+        // directory (their summaries are read already).
+        let local = TempDir::new("sagnac-merge-");
         let dirs: Vec<PathBuf> = (0..count)
-            .map(|k| local.0.join(Shard { index: k, count }.dir_name()))
+            .map(|k| local.path().join(Shard { index: k, count }.dir_name()))
             .collect();
-        for (s, rest, key) in &parts {
+        for (s, rest, key) in parts.iter().filter(|(_, rest, _)| rest != SUMMARY) {
             let path = dirs[s.index].join(rest);
             if let Some(parent) = path.parent() {
                 std::fs::create_dir_all(parent)
@@ -209,15 +205,6 @@ fn fan_in_summary(summaries: &[Option<Value>]) -> Option<Value> {
         .next()
         .filter(|s| s.get("fan_in").is_some())
         .cloned()
-}
-
-/// A local directory removed when dropped.
-struct TempDir(PathBuf);
-
-impl Drop for TempDir {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
 }
 
 /// The merge of a fan-in's shards (local directories by shard index): the gather, run once.

@@ -88,11 +88,7 @@ pub struct Bucket {
 /// environment, for a caller that holds its own (tests, an embedding program). Not cached.
 pub fn bucket_with_settings(url: &ObjectUrl, settings: &[(&str, &str)]) -> Result<Bucket, String> {
     let store = build_store(url, Some(settings)).map_err(|e| format!("{url}: {}", scrub(&e)))?;
-    Ok(Bucket {
-        scheme: url.scheme.clone(),
-        name: url.bucket.clone(),
-        store,
-    })
+    Ok(Bucket::new(url, store))
 }
 
 fn clients() -> &'static Mutex<Clients> {
@@ -123,11 +119,7 @@ pub fn bucket(url: &ObjectUrl) -> Result<Bucket, String> {
             s
         }
     };
-    Ok(Bucket {
-        scheme: url.scheme.clone(),
-        name: url.bucket.clone(),
-        store,
-    })
+    Ok(Bucket::new(url, store))
 }
 
 fn env_number(name: &str, default: f64) -> Result<f64, String> {
@@ -155,31 +147,27 @@ fn retry_config() -> Result<(RetryConfig, f64), String> {
     Ok((retry, timeout))
 }
 
-fn has_env(name: &str) -> bool {
-    std::env::var_os(name).is_some_and(|v| !v.is_empty())
-}
-
 fn build_store(
     url: &ObjectUrl,
     settings: Option<&[(&str, &str)]>,
 ) -> Result<Arc<dyn ObjectStore>, String> {
     let (retry, timeout) = retry_config()?;
-    // Explicit settings as the environment would give them.
-    let given = |name: &str| match settings {
-        Some(s) => s
-            .iter()
-            .any(|(k, v)| k.eq_ignore_ascii_case(name) && !v.is_empty()),
-        None => has_env(name),
+    // A setting as the explicit ones or else the environment give it (empty is unset).
+    let setting = |name: &str| -> Option<String> {
+        match settings {
+            Some(s) => s
+                .iter()
+                .find(|(k, _)| k.eq_ignore_ascii_case(name))
+                .map(|(_, v)| (*v).to_owned()),
+            None => std::env::var(name).ok(),
+        }
+        .filter(|v| !v.is_empty())
     };
+    let given = |name: &str| setting(name).is_some();
     let timeout_text = format!("{}ms", (timeout * 1000.0).round() as u64);
     let store: Arc<dyn ObjectStore> = match url.scheme.as_str() {
         "s3" | "s3a" => {
-            let anonymous = match settings {
-                Some(s) => s
-                    .iter()
-                    .any(|(k, v)| k.eq_ignore_ascii_case("AWS_SKIP_SIGNATURE") && *v == "true"),
-                None => std::env::var("AWS_SKIP_SIGNATURE").is_ok_and(|v| v == "true"),
-            };
+            let anonymous = setting("AWS_SKIP_SIGNATURE").is_some_and(|v| v == "true");
             let delegated = [
                 "AWS_WEB_IDENTITY_TOKEN_FILE",
                 "AWS_CONTAINER_CREDENTIALS_RELATIVE_URI",
@@ -260,7 +248,30 @@ fn build_store(
     Ok(store)
 }
 
+/// Runs `f` on every item, `CONCURRENT_REQUESTS` at a time; the first error, if any.
+fn concurrently<T, F, Fut>(items: impl IntoIterator<Item = T>, f: F) -> Result<(), String>
+where
+    F: Fn(T) -> Fut,
+    Fut: Future<Output = Result<(), String>>,
+{
+    let results: Vec<Result<(), String>> = block_on(
+        futures::stream::iter(items)
+            .map(f)
+            .buffer_unordered(CONCURRENT_REQUESTS)
+            .collect(),
+    );
+    results.into_iter().collect()
+}
+
 impl Bucket {
+    fn new(url: &ObjectUrl, store: Arc<dyn ObjectStore>) -> Self {
+        Self {
+            scheme: url.scheme.clone(),
+            name: url.bucket.clone(),
+            store,
+        }
+    }
+
     fn url(&self, key: &str) -> String {
         format!("{}://{}/{key}", self.scheme, self.name)
     }
@@ -271,19 +282,26 @@ impl Bucket {
 
     /// The object's size in bytes.
     pub fn size(&self, key: &str) -> Result<u64, String> {
+        self.size_if_present(key)?
+            .ok_or_else(|| format!("{}: no such object", self.url(key)))
+    }
+
+    /// The object's size, or `None` when the bucket has no such key (a missing bucket or a
+    /// refused request is an error).
+    pub fn size_if_present(&self, key: &str) -> Result<Option<u64>, String> {
         GET_REQUESTS.fetch_add(1, Ordering::Relaxed);
         match block_on(self.store.head(&Self::path(key))) {
-            Ok(meta) => Ok(meta.size),
+            Ok(meta) => Ok(Some(meta.size)),
             // A HEAD answer has no body to say whether the key or the bucket is missing; a
             // listing of the bucket does.
-            Err(e @ object_store::Error::NotFound { .. }) => {
+            Err(object_store::Error::NotFound { .. }) => {
                 let probe = block_on(self.store.list_with_delimiter(None));
                 GET_REQUESTS.fetch_add(1, Ordering::Relaxed);
                 match probe {
                     Err(p) if error_chain(&p).contains("NoSuchBucket") => {
                         Err(format!("{}: no such bucket", self.url(key)))
                     }
-                    _ => Err(describe(&self.url(key), &e)),
+                    _ => Ok(None),
                 }
             }
             // Nor whether the key was refused or the request: a one-byte read's answer has.
@@ -386,33 +404,21 @@ impl Bucket {
 
     /// Writes an object (replacing one there).
     pub fn put(&self, key: &str, bytes: Bytes) -> Result<(), String> {
-        let len = bytes.len();
-        block_on(self.store.put(&Self::path(key), PutPayload::from(bytes)))
-            .map_err(|e| describe(&self.url(key), &e))?;
-        PUT_REQUESTS.fetch_add(1, Ordering::Relaxed);
-        BYTES_STORED.fetch_add(len as u64, Ordering::Relaxed);
-        Ok(())
+        self.put_all(vec![(key.to_owned(), bytes)])
     }
 
     /// Writes several objects concurrently.
     pub fn put_all(&self, objects: Vec<(String, Bytes)>) -> Result<(), String> {
-        let store = &self.store;
-        let results: Vec<Result<(), String>> = block_on(
-            futures::stream::iter(objects)
-                .map(|(key, bytes)| async move {
-                    let len = bytes.len();
-                    store
-                        .put(&Self::path(&key), PutPayload::from(bytes))
-                        .await
-                        .map_err(|e| describe(&self.url(&key), &e))?;
-                    PUT_REQUESTS.fetch_add(1, Ordering::Relaxed);
-                    BYTES_STORED.fetch_add(len as u64, Ordering::Relaxed);
-                    Ok(())
-                })
-                .buffer_unordered(CONCURRENT_REQUESTS)
-                .collect(),
-        );
-        results.into_iter().collect()
+        concurrently(objects, |(key, bytes)| async move {
+            let len = bytes.len();
+            self.store
+                .put(&Self::path(&key), PutPayload::from(bytes))
+                .await
+                .map_err(|e| describe(&self.url(&key), &e))?;
+            PUT_REQUESTS.fetch_add(1, Ordering::Relaxed);
+            BYTES_STORED.fetch_add(len as u64, Ordering::Relaxed);
+            Ok(())
+        })
     }
 
     /// Keys and sizes of the objects under `prefix` (every depth), sorted by key.
@@ -432,38 +438,24 @@ impl Bucket {
 
     /// Copies objects inside the bucket, concurrently, `(from, to)` keys.
     pub fn copy_all(&self, pairs: &[(String, String)]) -> Result<(), String> {
-        let store = &self.store;
-        let results: Vec<Result<(), String>> = block_on(
-            futures::stream::iter(pairs)
-                .map(|(from, to)| async move {
-                    store
-                        .copy(&Self::path(from), &Self::path(to))
-                        .await
-                        .map_err(|e| describe(&self.url(from), &e))?;
-                    PUT_REQUESTS.fetch_add(1, Ordering::Relaxed);
-                    Ok(())
-                })
-                .buffer_unordered(CONCURRENT_REQUESTS)
-                .collect(),
-        );
-        results.into_iter().collect()
+        concurrently(pairs, |(from, to)| async move {
+            self.store
+                .copy(&Self::path(from), &Self::path(to))
+                .await
+                .map_err(|e| describe(&self.url(from), &e))?;
+            PUT_REQUESTS.fetch_add(1, Ordering::Relaxed);
+            Ok(())
+        })
     }
 
     /// Deletes objects (absent ones are not an error).
     pub fn delete_all(&self, keys: &[String]) -> Result<(), String> {
-        let store = &self.store;
-        let results: Vec<Result<(), String>> = block_on(
-            futures::stream::iter(keys)
-                .map(|key| async move {
-                    match store.delete(&Self::path(key)).await {
-                        Ok(()) | Err(object_store::Error::NotFound { .. }) => Ok(()),
-                        Err(e) => Err(describe(&self.url(key), &e)),
-                    }
-                })
-                .buffer_unordered(CONCURRENT_REQUESTS)
-                .collect(),
-        );
-        results.into_iter().collect()
+        concurrently(keys, |key| async move {
+            match self.store.delete(&Self::path(key)).await {
+                Ok(()) | Err(object_store::Error::NotFound { .. }) => Ok(()),
+                Err(e) => Err(describe(&self.url(key), &e)),
+            }
+        })
     }
 }
 

@@ -55,9 +55,5 @@ pub fn glob(pattern: &str) -> Result<Vec<ObjectUrl>, String> {
 
 /// Whether the object exists (a missing bucket or denied access is an error naming it).
 pub fn exists(url: &ObjectUrl) -> Result<bool, String> {
-    match bucket(url)?.size(&url.key) {
-        Ok(_) => Ok(true),
-        Err(e) if e.ends_with(": no such object") => Ok(false),
-        Err(e) => Err(e),
-    }
+    Ok(bucket(url)?.size_if_present(&url.key)?.is_some())
 }

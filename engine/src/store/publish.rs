@@ -97,10 +97,7 @@ pub fn publish(dir: &Path, out: &ObjectUrl) -> Result<(), String> {
     let summary_bytes = Bytes::from(
         std::fs::read(&summary.0).map_err(|e| format!("{}: {e}", summary.0.display()))?,
     );
-    let nonce = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| d.as_nanos());
-    let tmp = out.join(&format!("{TEMPORARY}{}-{nonce}", std::process::id()));
+    let tmp = out.join(&format!("{TEMPORARY}{}", crate::output::unique_suffix()));
     let parts: Vec<&(PathBuf, String)> = files.iter().filter(|(_, rel)| rel != SUMMARY).collect();
 
     // 1. Parts under the temporary prefix; old results untouched if this fails.
@@ -115,36 +112,20 @@ pub fn publish(dir: &Path, out: &ObjectUrl) -> Result<(), String> {
         return Err(e);
     }
 
-    // 2. Un-commit the old results, then replace them.
-    b.put(
-        &out.join(INCOMPLETE).key,
-        Bytes::from_static(b"results being replaced\n"),
-    )?;
-    b.delete_all(&[out.join(SUMMARY).key])?;
-    // Everything else goes: old results, and what interrupted runs left (their temporary
-    // prefixes included); only this upload's parts and the marker stay for now.
-    let own = format!("{}/", tmp.key);
-    let old: Vec<String> = b
-        .list(&out.key)?
-        .into_iter()
-        .filter_map(|(k, _)| {
-            let rel = relative(out, &k)?;
-            (rel != INCOMPLETE && !k.starts_with(&own)).then_some(k)
-        })
-        .collect();
-    b.delete_all(&old)?;
+    // 2. Replace the old results (and what interrupted runs left, their temporary prefixes
+    // included) by the parts, then commit.
     let moves: Vec<(String, String)> = parts
         .iter()
         .zip(&tmp_keys)
         .map(|((_, rel), from)| (from.clone(), out.join(rel).key))
         .collect();
-    b.copy_all(&moves)?;
-
-    // 3. Commit, then tidy up.
-    b.put(&out.join(SUMMARY).key, summary_bytes)?;
-    b.delete_all(&tmp_keys)?;
-    b.delete_all(&[out.join(INCOMPLETE).key])?;
-    Ok(())
+    replace(
+        out,
+        &moves,
+        summary_bytes,
+        &tmp_keys,
+        Some(&format!("{}/", tmp.key)),
+    )
 }
 
 /// Moves `(from, to)` objects in `out`'s bucket and writes `summary` as `out/summary.json`
@@ -156,15 +137,46 @@ pub fn commit_moves(
     summary: &[u8],
     remove_after: &[String],
 ) -> Result<(), String> {
+    replace(
+        out,
+        moves,
+        Bytes::copy_from_slice(summary),
+        remove_after,
+        None,
+    )
+}
+
+/// The commit under `out`, one way for runs and merges: the marker, the old summary gone
+/// (with `clear_except`, every other object under `out` too, but the marker and the keys
+/// starting with it), the objects moved, the summary written, then `sources` and the
+/// marker removed.
+fn replace(
+    out: &ObjectUrl,
+    moves: &[(String, String)],
+    summary: Bytes,
+    sources: &[String],
+    clear_except: Option<&str>,
+) -> Result<(), String> {
     let b = bucket(out)?;
     b.put(
         &out.join(INCOMPLETE).key,
         Bytes::from_static(b"results being replaced\n"),
     )?;
     b.delete_all(&[out.join(SUMMARY).key])?;
+    if let Some(keep) = clear_except {
+        let old: Vec<String> = b
+            .list(&out.key)?
+            .into_iter()
+            .filter_map(|(k, _)| {
+                let rel = relative(out, &k)?;
+                (rel != INCOMPLETE && !k.starts_with(keep)).then_some(k)
+            })
+            .collect();
+        b.delete_all(&old)?;
+    }
     b.copy_all(moves)?;
-    b.put(&out.join(SUMMARY).key, Bytes::copy_from_slice(summary))?;
-    b.delete_all(remove_after)?;
+    b.put(&out.join(SUMMARY).key, summary)?;
+    b.delete_all(sources)?;
     b.delete_all(&[out.join(INCOMPLETE).key])?;
     Ok(())
 }

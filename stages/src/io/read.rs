@@ -28,7 +28,7 @@ use sagnac_engine::{
 use serde::Deserialize;
 
 use super::common::{extension, is_unset, show};
-use super::input_file::{ChunkSource, InputFile};
+use super::input_file::{ChunkSource, Chunks, InputFile};
 use super::parquet_columns::{WholeColumnsError, decode_whole_columns};
 
 /// Rows of the time column used to estimate (or check) the sample rate.
@@ -352,6 +352,19 @@ impl ReadStage {
             format!("cannot open {}: {e}", show(&self.path))
         };
         PlanError::invalid(message).at_param(Some("path"))
+    }
+
+    /// The byte source of the file's pages with the column chunks of `roots` fetched (for a
+    /// remote file, in one concurrent batch; already held ones are not fetched again).
+    fn demanded_chunks(
+        &self,
+        md: &ArrowReaderMetadata,
+        roots: &[usize],
+    ) -> Result<Chunks, StageError> {
+        self.input
+            .chunks()
+            .and_then(|c| c.prefetch(md, roots, None).map(|()| c))
+            .map_err(|e| StageError::io(show(&self.path), e))
     }
 
     /// A reader of the file's Parquet pages of its own.
@@ -707,11 +720,7 @@ impl ReadStage {
             .as_ref()
             .ok_or_else(|| StageError::Internal("parquet metadata missing".into()))?;
         let roots: Vec<usize> = decode.iter().map(|&k| src.file_index[k]).collect();
-        let chunks = self
-            .input
-            .chunks()
-            .and_then(|c| c.prefetch(md, &roots, None).map(|()| c))
-            .map_err(|e| StageError::io(show(&self.path), e))?;
+        let chunks = self.demanded_chunks(md, &roots)?;
         let mask = ProjectionMask::roots(md.parquet_schema(), roots);
         let groups = md.metadata().num_row_groups();
         let per_group: Vec<Vec<RecordBatch>> = (0..groups)
@@ -757,11 +766,7 @@ impl ReadStage {
             return Ok(None);
         }
         let roots: Vec<usize> = decode.iter().map(|&k| src.file_index[k]).collect();
-        let chunks = self
-            .input
-            .chunks()
-            .and_then(|c| c.prefetch(md, &roots, None).map(|()| c))
-            .map_err(|e| StageError::io(show(&self.path), e))?;
+        let chunks = self.demanded_chunks(md, &roots)?;
         match decode_whole_columns(&chunks, md, &roots, &types, batch_rows) {
             Ok(columns) => {
                 let mut chunks: Vec<Vec<ArrayRef>> = vec![Vec::new(); src.schema.fields().len()];
