@@ -284,16 +284,12 @@ fn expand_inputs(inputs: &[String]) -> Result<Vec<PathBuf>, String> {
 
 /// An input named without a glob must be there: a file, or an object in its store.
 fn check_input_exists(input: &std::path::Path) -> Result<(), String> {
-    let found = match store::remote_url(input) {
-        None => input.is_file(),
-        Some(url) => store::exists(&url?)?,
-    };
-    if found {
-        Ok(())
-    } else if store::is_remote_path(input) {
-        Err(format!("input object {} does not exist", input.display()))
-    } else {
-        Err(format!("input file {} does not exist", input.display()))
+    match store::remote_url(input) {
+        None if input.is_file() => Ok(()),
+        None => Err(format!("input file {} does not exist", input.display())),
+        Some(url) => store::exists(&url?)?
+            .then_some(())
+            .ok_or_else(|| format!("input object {} does not exist", input.display())),
     }
 }
 

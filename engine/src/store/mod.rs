@@ -20,11 +20,6 @@ pub use object_file::ObjectFile;
 pub use publish::{SUMMARY, check_target, commit_moves, publish};
 pub use url::{ObjectUrl, is_remote};
 
-/// Whether `path` (as given on the command line) is an object-store URL.
-pub fn is_remote_path(path: &std::path::Path) -> bool {
-    path.to_str().is_some_and(is_remote)
-}
-
 /// The URL a command-line path names, when it is one.
 pub fn remote_url(path: &std::path::Path) -> Option<Result<ObjectUrl, String>> {
     let text = path.to_str()?;

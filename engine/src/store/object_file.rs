@@ -68,10 +68,6 @@ impl ObjectFile {
         }
     }
 
-    pub fn url(&self) -> &ObjectUrl {
-        &self.inner.url
-    }
-
     /// Bytes fetched for this object so far.
     pub fn fetched_bytes(&self) -> u64 {
         self.inner.fetched.load(Ordering::Relaxed)
